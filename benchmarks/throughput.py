@@ -119,7 +119,7 @@ def training(task: str, steps: int, **kwargs: Any) -> float:
 
     :param task: preset name
     :param steps: joint steps to time
-    :param kwargs: cadence settings (``train_freq``, ``gradient_steps``)
+    :param kwargs: EMIX arguments (the cadence: ``train_freq``, ``gradient_steps``; the method; ``overlap_learning``)
     """
     model = model_for(task, **kwargs)
     model.learning_starts = 10**9
@@ -391,6 +391,12 @@ def main() -> None:
             args.repeats, training, task, train_steps, train_freq=(4, "episode")
         )
         row["train_default_over_env_only"] = row["train_default_sps"] / row["env_only_sps"]
+        # Issue 9's targets: the paper's cadence, EMIX's defaults and the QMIX setting, with the
+        # gradient steps in a background thread (overlap_learning) and without.
+        for method, settings in TARGET_METHODS.items():
+            for overlap in (False, True):
+                key = f"train_{method}_{'overlap' if overlap else 'sequential'}_sps"
+                row[key] = median_of(args.repeats, training, task, train_steps, overlap_learning=overlap, **settings)
         row["learner_ms"] = {
             method: learner_ms(task, settings, max(5, int(20 * scale)))
             for method, settings in METHODS.items()
@@ -431,6 +437,10 @@ def main() -> None:
     print(f"\nwrote {out}")
 
 
+# The two settings issue 9 sets targets for: EMIX with no arguments, and QMIX.
+TARGET_METHODS: dict[str, dict[str, Any]] = {"EMIX": {}, "QMIX": METHODS["QMIX"]}
+
+
 def print_table(results: dict[str, Any]) -> None:
     """
     Print the results as Markdown tables.
@@ -449,6 +459,18 @@ def print_table(results: dict[str, Any]) -> None:
             f"| {row['train_every_4_episodes_sps']:.0f} | {row['train_default_over_env_only']:.2f} "
             f"| {learner['EMIX']:.1f} | {learner['QMIX']:.1f} | {learner['VDN']:.1f} |"
         )
+    print(
+        "\n| task | method | env only (steps/s) | train, sequential (steps/s) | train, overlap_learning (steps/s) "
+        "| overlap / sequential | overlap / env only |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    for name, row in results["tasks"].items():
+        for method in TARGET_METHODS:
+            sequential, overlap = row[f"train_{method}_sequential_sps"], row[f"train_{method}_overlap_sps"]
+            print(
+                f"| {name} | {method} | {row['env_only_sps']:.0f} | {sequential:.0f} | {overlap:.0f} "
+                f"| {overlap / sequential:.2f} | {overlap / row['env_only_sps']:.2f} |"
+            )
     breakdown_of = results["breakdown"]
     print(
         f"\n{breakdown_of['task']}, ms per collected episode (one gradient step each):\n"

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import copy
 import io
 import math
 import pathlib
+import threading
 import warnings
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
@@ -22,7 +24,7 @@ from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.buffers import EpisodeAccumulator, EpisodeBatch, EpisodeReplayBuffer
-from sb3_emix.policies import EMIXPolicy
+from sb3_emix.policies import EMIXPolicy, RNNAgent
 from sb3_emix.utils import atomic_save, deferred_interrupt
 from sb3_emix.vec_env import make_team_vec_env, team_env_settings
 
@@ -42,6 +44,36 @@ class RolloutState(NamedTuple):
     episodes: EpisodeAccumulator
     hidden: th.Tensor
     prev_actions: th.Tensor
+
+
+class _Learner:
+    """
+    Gradient steps running in a background thread (``overlap_learning``). Torch releases the GIL
+    inside its kernels, so they run beside the env on the other core. ``join`` hands back their
+    logs, or raises what they raised.
+
+    :param steps: the function taking the gradient steps, returning their logs
+    """
+
+    def __init__(self, steps: Callable[[], list[dict[str, float]]]) -> None:
+        self._steps = steps
+        self._logs: list[dict[str, float]] = []
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="sb3-emix-learner", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self._logs = self._steps()
+        except BaseException as error:  # re-raised in the main thread by join()
+            self._error = error
+
+    def join(self) -> list[dict[str, float]]:
+        """Wait for the steps to finish; return their logs or raise their exception."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._logs
 
 
 TEAM_OBS_KEYS = {"obs", "action_mask", "alive"}
@@ -86,6 +118,10 @@ class EMIX(OffPolicyAlgorithm):
     :param gradient_steps: gradient steps per ``train_freq`` (with ``"episode"``, per ``n``
         collected episodes; several env copies finishing together get one each)
     :param max_grad_norm: clip of the global gradient norm
+    :param overlap_learning: in ``learn()``, take each round of gradient steps in a background
+        thread while the next episodes are collected (on a second core); acting then uses the
+        agent's weights one round behind (``docs/algorithm.md``, "Overlapped learning"). Runs
+        with the same seed still give the same result
     :param n_envs: env copies when ``env`` is a ParallelEnv (ignored for a VecEnv)
     :param num_cpus: worker processes for the env copies (0 or 1: in this process)
     :param black_death: allow agents to leave mid-episode (padded, masked out of the energy);
@@ -128,6 +164,7 @@ class EMIX(OffPolicyAlgorithm):
         train_freq: int | tuple[int, str] = (1, "episode"),
         gradient_steps: int = 1,
         max_grad_norm: float = 10.0,
+        overlap_learning: bool = False,
         n_envs: int = 1,
         num_cpus: int = 0,
         black_death: bool | None = None,
@@ -204,6 +241,7 @@ class EMIX(OffPolicyAlgorithm):
         self.exploration_final_eps = exploration_final_eps
         self.exploration_steps = exploration_steps
         self.max_grad_norm = max_grad_norm
+        self.overlap_learning = overlap_learning
         self.exploration_rate = exploration_initial_eps
         self._n_target_updates = 0
         # What load() needs to rebuild the team env around a ParallelEnv; read from the env, its owner.
@@ -221,6 +259,8 @@ class EMIX(OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         super()._setup_model()
         self._rollout: RolloutState | None = None
+        self._learner: _Learner | None = None
+        self._actor: RNNAgent | None = None  # the acting copy of the agent under overlap_learning
 
     @property
     def n_target_mixers(self) -> int:
@@ -261,6 +301,8 @@ class EMIX(OffPolicyAlgorithm):
     def _on_episode_end(self) -> None:
         """Target updates count collected episodes (``target_update_interval``)."""
         if self._episode_num % self.target_update_interval == 0:
+            # The targets copy the online weights as they are after the last round of steps.
+            self._finish_learning()
             self.policy.update_targets(self._n_target_updates % self.n_target_mixers)
             self._n_target_updates += 1
 
@@ -298,24 +340,22 @@ class EMIX(OffPolicyAlgorithm):
         if policy.use_surprise:
             beta, reading, alive = self.beta, policy.surprise_update, batch.alive
             sigma = batch.obs.std(-1, correction=0)  # [B, T+1, N] within each agent's observation
-            # Only "joint" lets the surprise term reach the agent (through q); the paper's gradient
-            # (appendix, "EMIXgrad") is grad_theta Q_tot alone.
-            q_in = q if reading == "joint" else q.detach()
-            with th.no_grad():
-                lse_next_online = policy.surprise_mixer(
-                    batch.state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:]
-                )  # [B, T]
-                lse_next = (
-                    lse_next_online
-                    if policy.surprise_mixer_target is None  # "frozen": target = online
-                    else policy.surprise_mixer_target(batch.state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:])
-                )
             if reading == "frozen":
-                # Algorithm 1: only theta is updated; E is a stop-gradient term of the target.
+                # Algorithm 1: only theta is updated; E is a stop-gradient term of the target. With
+                # the surprise mixer never trained, its target is itself: both energies in one pass.
                 with th.no_grad():
-                    lse = policy.surprise_mixer(batch.state[:, :t], q_in, sigma[:, :t], alive[:, :t])  # [B, T]
+                    lse, lse_next = policy.surprise_mixer.energy_pair(batch.state, sigma, alive, q, q_next)
+                lse_next_online = lse_next
                 target = target + beta * (lse_next - lse)
             else:
+                # Only "joint" lets the surprise term reach the agent (through q); the paper's gradient
+                # (appendix, "EMIXgrad") is grad_theta Q_tot alone.
+                q_in = q if reading == "joint" else q.detach()
+                with th.no_grad():
+                    lse_next_online = policy.surprise_mixer(
+                        batch.state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:]
+                    )  # [B, T]
+                    lse_next = policy.surprise_mixer_target(batch.state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:])
                 lse = policy.surprise_mixer(batch.state[:, :t], q_in, sigma[:, :t], alive[:, :t])  # [B, T]
                 pred = pred + beta * lse
                 if reading == "potential":
@@ -349,11 +389,51 @@ class EMIX(OffPolicyAlgorithm):
         :param gradient_steps: number of gradient steps
         :param batch_size: episodes per batch
         """
+        self._finish_learning()
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
+        batches = (self.replay_buffer.sample(batch_size) for _ in range(gradient_steps))
+        self._record_train_logs(self._gradient_steps(batches))
+
+    def _train_in_background(self, gradient_steps: int, batch_size: int) -> None:
+        """
+        :meth:`train` in a background thread (``overlap_learning``): the batches are drawn now,
+        in order, and the acting copy of the agent takes the weights as they are now, so the run
+        does not depend on how the threads are scheduled.
+
+        :param gradient_steps: number of gradient steps
+        :param batch_size: episodes per batch
+        """
+        self._finish_learning()
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        batches = [self.replay_buffer.sample(batch_size) for _ in range(gradient_steps)]
+        self._acting_agent().load_state_dict(self.policy.agent.state_dict())
+        self._learner = _Learner(lambda: self._gradient_steps(batches))
+
+    def _finish_learning(self) -> None:
+        """Wait for the gradient steps running in the background, if any, and log them."""
+        learner, self._learner = self._learner, None
+        if learner is not None:
+            self._record_train_logs(learner.join())
+
+    def _acting_agent(self) -> RNNAgent:
+        """The agent that acts in ``learn()``: the policy's, or its copy under ``overlap_learning``."""
+        if not self.overlap_learning:
+            return self.policy.agent
+        if self._actor is None:
+            self._actor = copy.deepcopy(self.policy.agent).requires_grad_(False).eval()
+        return self._actor
+
+    def _gradient_steps(self, batches: Iterable[EpisodeBatch]) -> list[dict[str, float]]:
+        """
+        One gradient step per batch.
+
+        :param batches: sampled episodes
+        :return: each step's statistics
+        """
         logs: list[dict[str, float]] = []
-        for _ in range(gradient_steps):
-            batch = self.replay_buffer.sample(batch_size)
+        for batch in batches:
             self.policy.optimizer.zero_grad(set_to_none=True)
             n_real = batch.mask.sum()
             totals: dict[str, th.Tensor] = {}
@@ -373,7 +453,16 @@ class EMIX(OffPolicyAlgorithm):
                 self.policy.optimizer.step()
                 self._n_updates += 1
             logs.append({**values, "grad_norm": float(grad_norm)})
+        return logs
 
+    def _record_train_logs(self, logs: list[dict[str, float]]) -> None:
+        """
+        Record the mean of each statistic over the steps (SB3's ``train/`` keys).
+
+        :param logs: each step's statistics
+        """
+        if not logs:
+            return
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key in logs[0]:
             finite = [log[key] for log in logs if not math.isnan(log[key])]
@@ -429,7 +518,8 @@ class EMIX(OffPolicyAlgorithm):
         :param log_interval: dump logs every this many episodes
         :return: steps and episodes collected, and whether to go on
         """
-        self.policy.set_training_mode(False)
+        if not self.overlap_learning:  # else the policy's modules may be mid-step in the learner thread
+            self.policy.set_training_mode(False)
         try:
             return self._collect(env, callback, train_freq, replay_buffer, log_interval)
         except BaseException:
@@ -449,6 +539,7 @@ class EMIX(OffPolicyAlgorithm):
         log_interval: int | None,
     ) -> RolloutReturn:
         accumulator, hidden, prev = self._rollout
+        agent = self._acting_agent()
         n_steps = n_episodes = 0
         # Steps counted in num_timesteps but not yet recorded in the accumulator (this step's,
         # between the count and the record).
@@ -457,7 +548,7 @@ class EMIX(OffPolicyAlgorithm):
             callback.on_rollout_start()
             while should_collect_more_steps(train_freq, n_steps, n_episodes):
                 obs, action_mask = self._obs_tensors(self._last_obs)
-                actions_th, hidden = self.policy.act(obs, action_mask, hidden, prev, self.exploration_rate)
+                actions_th, hidden = self.policy.act(obs, action_mask, hidden, prev, self.exploration_rate, agent)
                 actions = actions_th.cpu().numpy()
                 new_obs, rewards, dones, infos = env.step(actions)
                 self.num_timesteps += env.num_envs
@@ -518,6 +609,7 @@ class EMIX(OffPolicyAlgorithm):
         :return: actions ([n_envs, N], or [N] for one env's observation) and the next state
         """
         check_team_observation(observation)
+        self._finish_learning()  # act with whole gradient steps only
         vectorized = np.asarray(observation["obs"]).ndim == 3
         if not vectorized:
             observation = {k: np.asarray(v)[None] for k, v in observation.items()}
@@ -568,19 +660,27 @@ class EMIX(OffPolicyAlgorithm):
         # waits for max(batch_size, learning_starts) *episodes*, and with train_freq in episodes a
         # rollout that ends several copies' episodes at once gets a gradient step for each.
         callback.on_training_start(locals(), globals())
-        while self.num_timesteps < total_timesteps:
-            rollout = self.collect_rollouts(
-                self.env, callback, self.train_freq, self.replay_buffer, log_interval=log_interval
-            )
-            if not rollout.continue_training:
-                break
-            if self.replay_buffer.size() >= max(self.batch_size, self.learning_starts):
-                if self.train_freq.unit == TrainFrequencyUnit.EPISODE:
-                    steps = round(self.gradient_steps * rollout.n_episodes / self.train_freq.frequency)
-                else:
-                    steps = self.gradient_steps
-                if steps > 0:
-                    self.train(steps, self.batch_size)
+        if self.overlap_learning:
+            # Acting starts from the weights as they are (set_parameters, load, an earlier learn).
+            self._acting_agent().load_state_dict(self.policy.agent.state_dict())
+        train = self._train_in_background if self.overlap_learning else self.train
+        try:
+            while self.num_timesteps < total_timesteps:
+                rollout = self.collect_rollouts(
+                    self.env, callback, self.train_freq, self.replay_buffer, log_interval=log_interval
+                )
+                if not rollout.continue_training:
+                    break
+                if self.replay_buffer.size() >= max(self.batch_size, self.learning_starts):
+                    if self.train_freq.unit == TrainFrequencyUnit.EPISODE:
+                        steps = round(self.gradient_steps * rollout.n_episodes / self.train_freq.frequency)
+                    else:
+                        steps = self.gradient_steps
+                    if steps > 0:
+                        train(steps, self.batch_size)
+        finally:
+            # learn() returns (or raises) with every gradient step it started finished.
+            self._finish_learning()
         callback.on_training_end()
         if not warned and self._n_updates == updates_before and self.num_timesteps >= total_timesteps:
             first = max(self.batch_size, self.learning_starts)
@@ -635,8 +735,42 @@ class EMIX(OffPolicyAlgorithm):
         return True
 
     def _excluded_save_params(self) -> list[str]:
-        # The rollout state belongs to the env's current episodes, which a load does not restore.
-        return [*super()._excluded_save_params(), "_rollout", "_last_obs", "_last_episode_starts", "_last_original_obs"]
+        # The rollout state belongs to the env's current episodes, which a load does not restore;
+        # the learner thread and the acting copy of the agent exist only within learn().
+        return [
+            *super()._excluded_save_params(),
+            "_rollout",
+            "_last_obs",
+            "_last_episode_starts",
+            "_last_original_obs",
+            "_learner",
+            "_actor",
+        ]
+
+    def get_parameters(self) -> dict[str, dict]:
+        """
+        The policy's and optimizer's state dicts (SB3's), after any gradient steps in progress.
+
+        :return: a dict of state dicts, by object name
+        """
+        self._finish_learning()
+        return super().get_parameters()
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, dict],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """
+        Load parameters (SB3's), after any gradient steps in progress have finished.
+
+        :param load_path_or_dict: a saved model's path, or the dict of :meth:`get_parameters`
+        :param exact_match: every parameter must be given
+        :param device: where to put them
+        """
+        self._finish_learning()
+        super().set_parameters(load_path_or_dict, exact_match, device)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -655,6 +789,7 @@ class EMIX(OffPolicyAlgorithm):
         :param exclude: attributes not to save, in addition to the defaults
         :param include: attributes to save even if excluded by default
         """
+        self._finish_learning()
         if isinstance(path, io.BufferedIOBase):
             super().save(path, exclude, include)
         else:

@@ -241,9 +241,9 @@ class VDNMixer(Mixer):
 MIXERS: dict[str, type[Mixer]] = {"qmix": QMixer, "vdn": VDNMixer}
 
 
-def scalar_relu_linear(x: th.Tensor, layer: nn.Linear, weight: th.Tensor) -> th.Tensor:
+def scalar_relu_tables(layer: nn.Linear, weight: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """
-    ``F.linear(F.relu(layer(x[..., None])), weight)`` for a scalar input, in O(H) per element.
+    Tables that evaluate ``F.linear(F.relu(layer(x[..., None])), weight)`` for scalar x in O(H).
 
     Unit j contributes ``weight[:, j] * (w_j x + b_j)`` exactly when ``w_j x + b_j > 0``, i.e. on
     one side of its threshold ``-b_j / w_j``. With the units sorted by threshold, the active set
@@ -252,27 +252,52 @@ def scalar_relu_linear(x: th.Tensor, layer: nn.Linear, weight: th.Tensor) -> th.
     This is the same function with the same gradients (almost everywhere, like ReLU itself),
     without the [M, H] x [H, H] product that dominated EMIX's update.
 
-    :param x: [...] scalar inputs
     :param layer: the ``Linear(1, H)`` before the ReLU
     :param weight: [O, H] the weight applied after the ReLU
-    :return: [..., O]
+    :return: the sorted thresholds [H] and the tables A and B, each [H + 1, O]
     """
     w, b = layer.weight[:, 0], layer.bias  # [H]
     sign = th.sign(w)
     threshold = th.where(w == 0, th.full_like(w, math.inf), -b / w.where(w != 0, th.ones_like(w)))
     order = th.argsort(threshold.detach())
-    slope, intercept = weight * w, weight * b  # [O, H]: unit j's contribution is slope_j x + intercept_j
+    # Unit-major ([H, O], contiguous) so that sorting the units and the cumulative sums run along rows.
+    weight_t = weight.t().contiguous()
+    slope, intercept = weight_t * w[:, None], weight_t * b[:, None]  # unit j: slope_j x + intercept_j
     # Units with w < 0 are active below their threshold, those with w = 0 always (if b > 0).
-    always = (sign < 0) | ((sign == 0) & (b > 0))
-    base_slope = (slope * always).sum(1)
-    base_intercept = (intercept * always).sum(1)
-    steps = sign[order]
+    always = ((sign < 0) | ((sign == 0) & (b > 0))).to(weight.dtype)[:, None]
+    steps = sign[order, None]
     zero = weight.new_zeros(1, weight.shape[0])
-    table_a = base_slope + th.cat([zero, th.cumsum((slope[:, order] * steps).t(), 0)])  # [H+1, O]
-    table_b = base_intercept + th.cat([zero, th.cumsum((intercept[:, order] * steps).t(), 0)])
-    k = th.searchsorted(threshold.detach()[order].contiguous(), x.detach().reshape(-1).contiguous())
-    out = x.reshape(-1, 1) * table_a[k] + table_b[k]
-    return out.reshape(*x.shape, weight.shape[0])
+    table_a = (slope * always).sum(0) + th.cat([zero, th.cumsum(slope[order] * steps, 0)])  # [H+1, O]
+    table_b = (intercept * always).sum(0) + th.cat([zero, th.cumsum(intercept[order] * steps, 0)])
+    return threshold.detach()[order].contiguous(), table_a, table_b
+
+
+def scalar_relu_apply(x: th.Tensor, tables: tuple[th.Tensor, th.Tensor, th.Tensor]) -> th.Tensor:
+    """
+    Evaluate the function of :func:`scalar_relu_tables` at ``x``.
+
+    :param x: [...] scalar inputs
+    :param tables: what :func:`scalar_relu_tables` returned
+    :return: [..., O]
+    """
+    thresholds, table_a, table_b = tables
+    k = th.searchsorted(thresholds, x.detach().reshape(-1).contiguous())
+    # index_select, not table[k]: several times faster than advanced indexing on the CPU.
+    out = th.addcmul(table_b.index_select(0, k), x.reshape(-1, 1), table_a.index_select(0, k))
+    return out.reshape(*x.shape, table_a.shape[1])
+
+
+def scalar_relu_linear(x: th.Tensor, layer: nn.Linear, weight: th.Tensor) -> th.Tensor:
+    """
+    ``F.linear(F.relu(layer(x[..., None])), weight)`` for a scalar input, in O(H) per element
+    (see :func:`scalar_relu_tables`).
+
+    :param x: [...] scalar inputs
+    :param layer: the ``Linear(1, H)`` before the ReLU
+    :param weight: [O, H] the weight applied after the ReLU
+    :return: [..., O]
+    """
+    return scalar_relu_apply(x, scalar_relu_tables(layer, weight))
 
 
 class SurpriseMixer(nn.Module):
@@ -298,6 +323,28 @@ class SurpriseMixer(nn.Module):
         self.surp_net = nn.Sequential(nn.Linear(1, hidden_dim), nn.ReLU())
         self.main_net = nn.Sequential(nn.Linear(3 * hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1))
 
+    # main_net's first layer on cat([s, q, sigma]) is the sum of three products with slices of its
+    # weight. Summing them skips the 768-wide concatenation, the state's share is computed once per
+    # step (not per agent), and the two scalar branches take O(H) per input instead of an H x H
+    # product (see scalar_relu_tables).
+    def _step_inputs(self, state: th.Tensor, sigma: th.Tensor) -> th.Tensor:
+        """[..., N, H]: the state's and the observation std's shares of the first layer."""
+        first, h = self.main_net[0], self.state_net[0].out_features
+        state_share = F.linear(self.state_net(state), first.weight[:, :h], first.bias).unsqueeze(-2)
+        return state_share + scalar_relu_apply(sigma, scalar_relu_tables(self.surp_net[0], first.weight[:, 2 * h :]))
+
+    def _q_tables(self) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        h = self.state_net[0].out_features
+        return scalar_relu_tables(self.q_net[0], self.main_net[0].weight[:, h : 2 * h])
+
+    def _energy(self, pre: th.Tensor, alive: th.Tensor) -> th.Tensor:
+        """Log-sum-exp over alive agents of V, from the first layer's pre-activation [..., N, H]."""
+        v = self.main_net[2](F.relu(pre)).squeeze(-1)  # [..., N]
+        any_alive = alive.any(-1, keepdim=True)
+        # Filling all-dead rows with 0 (not -inf) keeps logsumexp and its gradient finite there.
+        v = v.masked_fill(~alive, -math.inf).masked_fill(~any_alive, 0.0)
+        return th.logsumexp(v, dim=-1) * any_alive.squeeze(-1)
+
     def forward(self, state: th.Tensor, q: th.Tensor, sigma: th.Tensor, alive: th.Tensor) -> th.Tensor:
         """
         :param state: [..., S] global states
@@ -306,19 +353,29 @@ class SurpriseMixer(nn.Module):
         :param alive: [..., N] bool, agents present at that step
         :return: [...] energy, logsumexp over alive agents of V[..., n]
         """
-        # main_net's first layer on cat([s, q, sigma]) is the sum of three products with slices of
-        # its weight. Summing them skips the 768-wide concatenation, the state's share is computed
-        # once per step (not per agent), and the two scalar branches take O(H) per input instead
-        # of an H x H product (see scalar_relu_linear).
-        first, h = self.main_net[0], self.state_net[0].out_features
-        pre = F.linear(self.state_net(state), first.weight[:, :h], first.bias).unsqueeze(-2)  # [..., 1, H]
-        pre = pre + scalar_relu_linear(q, self.q_net[0], first.weight[:, h : 2 * h])  # [..., N, H]
-        pre = pre + scalar_relu_linear(sigma, self.surp_net[0], first.weight[:, 2 * h :])
-        v = self.main_net[2](F.relu(pre)).squeeze(-1)  # [..., N]
-        any_alive = alive.any(-1, keepdim=True)
-        # Filling all-dead rows with 0 (not -inf) keeps logsumexp and its gradient finite there.
-        v = v.masked_fill(~alive, -math.inf).masked_fill(~any_alive, 0.0)
-        return th.logsumexp(v, dim=-1) * any_alive.squeeze(-1)
+        pre = self._step_inputs(state, sigma) + scalar_relu_apply(q, self._q_tables())
+        return self._energy(pre, alive)
+
+    def energy_pair(
+        self, state: th.Tensor, sigma: th.Tensor, alive: th.Tensor, q: th.Tensor, q_next: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The energy at steps ``0..T-1`` with ``q`` and at steps ``1..T`` with ``q_next``, as two
+        :meth:`forward` calls would give, with each step's state and sigma shares computed once.
+
+        :param state: [B, T+1, S] global states of whole episodes
+        :param sigma: [B, T+1, N] observation stds
+        :param alive: [B, T+1, N] bool, agents present
+        :param q: [B, T, N] Q-values at steps 0..T-1
+        :param q_next: [B, T, N] Q-values at steps 1..T
+        :return: the two energies, each [B, T]
+        """
+        steps = self._step_inputs(state, sigma)  # [B, T+1, N, H]
+        q_share = scalar_relu_apply(th.stack([q, q_next]), self._q_tables())  # [2, B, T, N, H]
+        return (
+            self._energy(steps[:, :-1] + q_share[0], alive[:, :-1]),
+            self._energy(steps[:, 1:] + q_share[1], alive[:, 1:]),
+        )
 
 
 class EMIXPolicy(BasePolicy):
@@ -481,6 +538,7 @@ class EMIXPolicy(BasePolicy):
         hidden: th.Tensor,
         prev_actions: th.Tensor,
         epsilon: float = 0.0,
+        agent: RNNAgent | None = None,
     ) -> tuple[th.Tensor, th.Tensor]:
         """
         One step of per-agent epsilon-greedy acting; masked actions are never chosen.
@@ -490,10 +548,12 @@ class EMIXPolicy(BasePolicy):
         :param hidden: [E, N, H] GRU state
         :param prev_actions: [E, N] previous actions (-1 at an episode start)
         :param epsilon: probability that an agent acts uniformly among its available actions
+        :param agent: the agent network to act with (default: this policy's; ``overlap_learning``
+            acts with a copy while the policy's is being trained)
         :return: actions [E, N] and the new hidden state
         """
         with th.no_grad():
-            q, hidden = self.agent.step(obs, prev_actions, hidden)
+            q, hidden = (self.agent if agent is None else agent).step(obs, prev_actions, hidden)
             actions = q.masked_fill(~action_mask, -math.inf).argmax(-1)
             if epsilon > 0:
                 # argmax of uniform noise over the available actions is a uniform valid action.

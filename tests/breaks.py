@@ -36,7 +36,10 @@ BREAKS = [
     ("padding mask dropped", "td = (pred - target) * mask", "td = pred - target"),
     ("detach of q removed", 'q_in = q if reading == "joint" else q.detach()', "q_in = q"),
     ("detach of q added", 'q_in = q if reading == "joint" else q.detach()', "q_in = q.detach()"),
-    ("online surprise mixer for the target one", "if policy.surprise_mixer_target is None", "if True"),
+    ("online surprise mixer for the target one",
+     "lse_next = policy.surprise_mixer_target(", "lse_next = policy.surprise_mixer("),
+    ("q' for q in the frozen energies", "energy_pair(batch.state, sigma, alive, q, q_next)",
+     "energy_pair(batch.state, sigma, alive, q_next, q_next)"),
     ("next action from step t, not t+1", "a_next = q_all[:, 1:]", "a_next = q_all[:, :t]"),
 ]  # fmt: skip
 

@@ -300,3 +300,16 @@ def test_chunked_backward_gives_the_whole_batch_gradient_step(tmp_path, monkeypa
     assert any(not th.equal(results[0][k], v) for k, v in model.policy.state_dict().items())
     for key, value in results[0].items():
         th.testing.assert_close(results[1][key], value, rtol=1e-4, atol=1e-6)
+
+
+def test_energy_pair_equals_two_forward_calls_with_dead_agents():
+    th.manual_seed(1)
+    mixer = SurpriseMixer(state_dim=5, hidden_dim=16)
+    b, t, n = 4, 6, 3
+    state, sigma = th.randn(b, t + 1, 5), th.rand(b, t + 1, n)
+    q, q_next = th.randn(b, t, n), th.randn(b, t, n)
+    alive = th.rand(b, t + 1, n) > 0.3
+    alive[0, 2] = False  # a step with nobody alive
+    now, after = mixer.energy_pair(state, sigma, alive, q, q_next)
+    th.testing.assert_close(now, mixer(state[:, :t], q, sigma[:, :t], alive[:, :t]))
+    th.testing.assert_close(after, mixer(state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:]))
