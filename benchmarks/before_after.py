@@ -5,7 +5,8 @@
 
 Each commit is checked out into a temporary git worktree and measured in a fresh process that
 imports ``sb3_emix`` from there (simple_spread N=3; learner = median of 25 gradient steps on 32
-episodes; acting = median of 3 x 2500 steps with learning off; memory = peak RSS after 25k
+episodes, for EMIX's default reading, EMIX's "detached" where the commit has it,
+and QMIX; acting = median of 3 x 2500 steps with learning off; memory = peak RSS after 25k
 steps of rware tiny-2ag with training). This produced the before/after table of
 ``docs/benchmarks.md``.
 """
@@ -36,8 +37,16 @@ def spread():
     return simple_spread_module.parallel_env(N=3, local_ratio=0.0, max_cycles=25, continuous_actions=False)
 out = {}
 if sys.argv[2] == "speed":
-    for name, kw in {"EMIX": dict(beta=0.01, n_target_mixers=2), "QMIX": dict(beta=0.0, n_target_mixers=1)}.items():
-        model = EMIX("MlpPolicy", spread(), seed=0, device="cpu", learning_starts=10**9, **kw)
+    settings = {
+        "EMIX": dict(beta=0.01, n_target_mixers=2),  # the commit's default reading
+        "EMIX_detached": dict(beta=0.01, n_target_mixers=2, surprise_update="detached"),
+        "QMIX": dict(beta=0.0, n_target_mixers=1),
+    }
+    for name, kw in settings.items():
+        try:
+            model = EMIX("MlpPolicy", spread(), seed=0, device="cpu", learning_starts=10**9, **kw)
+        except (TypeError, ValueError):  # a commit before surprise_update, or without this reading
+            continue
         model.learn(1000)
         for _ in range(3):
             model.train(1, 32)

@@ -28,7 +28,7 @@ def main() -> None:
     parser.add_argument(
         "--methods",
         nargs="+",
-        default=["QMIX", "TwinQMIX", "EMIX-joint", "EMIX-detached", "EMIX-frozen", "EMIX-potential"],
+        default=["QMIX", "TwinQMIX", "EMIX-detached", "EMIX-frozen"],
     )
     args = parser.parse_args()
     sys.path[:0] = [args.root, str(Path(args.root) / "benchmarks")]

@@ -103,11 +103,10 @@ class EMIX(OffPolicyAlgorithm):
     :param gamma: discount factor
     :param beta: weight of the energy (surprise) term; 0 disables it
     :param surprise_update: how the paper's surprise term is read (``docs/algorithm.md``,
-        "Readings of the surprise term"): ``"frozen"`` (Algorithm 1: the surprise mixer keeps its
-        initial weights and ``beta * E`` is a fixed term of the target), ``"joint"`` (beta * lse on
-        both sides, every network trained through it, the agent through q), ``"detached"`` (as
-        ``"joint"`` with q detached where it enters the surprise mixer) or ``"potential"`` (as
-        ``"detached"`` with lse' discounted like a shaping potential; ours, not the paper's)
+        "Readings of the surprise term"): ``"detached"`` (the default: beta * lse on both sides;
+        the surprise mixer is trained by it, the agent and mixer only through Q_tot, as q enters
+        the surprise mixer detached) or ``"frozen"`` (Algorithm 1: the surprise mixer keeps its
+        initial weights and ``beta * E`` is a fixed term of the target)
     :param n_target_mixers: number m of target mixers; the TD target takes their minimum
     :param mixer: ``"qmix"`` (monotonic hypernetwork mixer) or ``"vdn"`` (sum)
     :param target_update_interval: collected episodes between target updates
@@ -154,7 +153,7 @@ class EMIX(OffPolicyAlgorithm):
         batch_size: int = 32,
         gamma: float = 0.99,
         beta: float = 0.01,
-        surprise_update: str = "frozen",
+        surprise_update: str = "detached",
         n_target_mixers: int = 2,
         mixer: str = "qmix",
         target_update_interval: int = 200,
@@ -348,21 +347,15 @@ class EMIX(OffPolicyAlgorithm):
                 lse_next_online = lse_next
                 target = target + beta * (lse_next - lse)
             else:
-                # Only "joint" lets the surprise term reach the agent (through q); the paper's gradient
-                # (appendix, "EMIXgrad") is grad_theta Q_tot alone.
-                q_in = q if reading == "joint" else q.detach()
+                # q enters detached: the agent and mixer learn through Q_tot alone, the paper's
+                # gradient (appendix, "EMIXgrad"). lse' of the online network is only the diagnostics'
+                # (the lag/temporal split); it takes no part in the backward pass.
+                lse, lse_next_online = policy.surprise_mixer.energy_pair(batch.state, sigma, alive, q.detach(), q_next)
+                lse_next_online = lse_next_online.detach()
                 with th.no_grad():
-                    lse_next_online = policy.surprise_mixer(
-                        batch.state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:]
-                    )  # [B, T]
                     lse_next = policy.surprise_mixer_target(batch.state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:])
-                lse = policy.surprise_mixer(batch.state[:, :t], q_in, sigma[:, :t], alive[:, :t])  # [B, T]
                 pred = pred + beta * lse
-                if reading == "potential":
-                    # Discounted like a shaping potential (Ng et al. 1999): this anchors V_surp's level.
-                    target = target + self.gamma * (1.0 - batch.terminated) * beta * lse_next
-                else:
-                    target = target + beta * lse_next
+                target = target + beta * lse_next
             energy = lse_next - lse.detach()  # E = lse' - lse = lag + temporal
             stats.update(
                 energy_ratio=(energy * mask).sum() / n_real,

@@ -18,7 +18,19 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 # Readings of the paper's surprise term (docs/algorithm.md, "Readings of the surprise term").
-SURPRISE_UPDATES = ("frozen", "joint", "detached", "potential")
+# The default first: chosen by the pre-registered comparison of docs/results.md (issue 8).
+SURPRISE_UPDATES = ("detached", "frozen")
+# Readings that were compared and removed (docs/results.md, issue 8), with the reason a user is told.
+REMOVED_SURPRISE_UPDATES = {
+    "joint": (
+        "it trained the agent through the non-monotonic surprise mixer (q entered it with its gradient), "
+        "which the paper's gradient (grad_theta Q_tot) does not, and it was not among the two best readings"
+    ),
+    "potential": (
+        "discounting lse' like a shaping potential (our reading, not the paper's) did not keep the energy "
+        "term from swamping the reward on LBF, and 'detached' ranked above it on both tasks"
+    ),
+}
 
 
 class RNNAgent(nn.Module):
@@ -394,7 +406,7 @@ class EMIXPolicy(BasePolicy):
     :param use_surprise: build the surprise mixers (``beta > 0``)
     :param surprise_update: reading of the surprise term, one of :data:`SURPRISE_UPDATES`; with
         ``"frozen"`` the surprise mixer keeps its initial weights (it is not optimised and serves
-        as its own target), otherwise it is trained and has a target copy
+        as its own target); with ``"detached"`` it is trained and has a target copy
     :param agent_hidden_dim: GRU hidden size of the agent
     :param mixer_embed_dim: QMIX mixing embedding size
     :param hypernet_dim: QMIX hypernetwork hidden size
@@ -413,7 +425,7 @@ class EMIXPolicy(BasePolicy):
         mixer_kwargs: dict[str, Any] | None = None,
         n_target_mixers: int = 2,
         use_surprise: bool = True,
-        surprise_update: str = "frozen",
+        surprise_update: str = "detached",
         agent_hidden_dim: int = 64,
         mixer_embed_dim: int = 32,
         hypernet_dim: int = 64,
@@ -429,6 +441,12 @@ class EMIXPolicy(BasePolicy):
             mixer_class = MIXERS[mixer]
         elif not (isinstance(mixer_class, type) and issubclass(mixer_class, Mixer)):
             raise TypeError(f"mixer_class must be a subclass of sb3_emix.policies.Mixer, got {mixer_class!r}")
+        if surprise_update in REMOVED_SURPRISE_UPDATES:
+            raise ValueError(
+                f"surprise_update={surprise_update!r} was removed: {REMOVED_SURPRISE_UPDATES[surprise_update]} "
+                f"(docs/results.md, 'The surprise term'). Use one of {SURPRISE_UPDATES}. A model trained with it "
+                "cannot be loaded by this version of sb3_emix."
+            )
         if surprise_update not in SURPRISE_UPDATES:
             raise ValueError(f"surprise_update must be one of {SURPRISE_UPDATES}, got {surprise_update!r}")
         if n_target_mixers < 1:

@@ -21,7 +21,7 @@ def test_the_algorithm_reads_its_structure_from_the_policy():
     [
         (dict(beta=0.0), dict(beta=0.01), "trained with beta=0 and has no surprise mixer"),
         (dict(n_target_mixers=2), dict(n_target_mixers=3), "built with n_target_mixers=2"),
-        (dict(surprise_update="joint"), dict(surprise_update="frozen"), "built with surprise_update='joint'"),
+        (dict(surprise_update="detached"), dict(surprise_update="frozen"), "built with surprise_update='detached'"),
     ],
 )
 def test_a_load_cannot_change_the_networks_structure(tmp_path, saved, override, words):
@@ -59,3 +59,19 @@ def test_team_settings_given_beside_a_team_vec_env_must_match_it():
     with pytest.raises(ValueError, match="env settings. Pass them to make_team_vec_env"):
         toy_model(team, reward_aggregation="mean")
     toy_model(team, reward_aggregation="sum")
+
+
+def test_a_removed_reading_is_refused_with_its_reason_on_construction_and_on_load(tmp_path):
+    from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
+
+    with pytest.raises(ValueError, match="surprise_update='joint' was removed: it trained the agent through"):
+        toy_model(surprise_update="joint")
+    # A checkpoint saved with it (as sb3_emix could before): its settings rewritten to the removed reading.
+    toy_model(surprise_update="detached").save(tmp_path / "m.zip")
+    data, params, _ = load_from_zip_file(tmp_path / "m.zip")
+    data["policy_kwargs"]["surprise_update"] = "joint"
+    save_to_zip_file(tmp_path / "old.zip", data=data, params=params)
+    before = (tmp_path / "old.zip").read_bytes()
+    with pytest.raises(ValueError, match="was removed.*cannot be loaded by this version"):
+        EMIX.load(tmp_path / "old.zip")
+    assert (tmp_path / "old.zip").read_bytes() == before

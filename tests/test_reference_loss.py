@@ -165,13 +165,13 @@ def reference_loss(model, batch: EpisodeBatch) -> th.Tensor:
             pred = q_tot
             if policy.use_surprise:
                 lse_next = energy(surprise_target, s_next, q_next, batch.obs[b, t + 1], batch.alive[b, t + 1]).detach()
-                q_in = q if reading == "joint" else [x.detach() for x in q]
-                lse = energy(policy.surprise_mixer, s, q_in, batch.obs[b, t], batch.alive[b, t])
+                # q enters the surprise mixer detached in every reading: the agent learns through Q_tot.
+                lse = energy(policy.surprise_mixer, s, [x.detach() for x in q], batch.obs[b, t], batch.alive[b, t])
                 if reading == "frozen":
                     y = y + BETA * (lse_next - lse.detach())
                 else:
                     pred = pred + BETA * lse
-                    y = y + (GAMMA * alive_next * BETA * lse_next if reading == "potential" else BETA * lse_next)
+                    y = y + BETA * lse_next
             total = total + (pred - y.detach()) ** 2
     return total / count
 
@@ -231,7 +231,7 @@ def test_energy_split_adds_up_and_the_lag_vanishes_when_targets_equal_online():
 def test_surprise_to_reward_scale_is_logged():
     from stable_baselines3.common.logger import configure
 
-    model = toy_model(beta=0.1, surprise_update="potential")
+    model = toy_model(beta=0.1, surprise_update="detached")
     model.set_logger(configure(None, []))
     model.learn(150)
     values = model.logger.name_to_value
