@@ -36,6 +36,8 @@ BREAKS = [
      "energy_pair(batch.state, sigma, alive, q, q_next)"),
     ("online surprise mixer for the target one",
      "lse_next = policy.surprise_mixer_target(", "lse_next = policy.surprise_mixer("),
+    ("frozen energies with their gradient (no_grad removed)",
+     "with th.no_grad():\n                    lse, lse_next", "if True:\n                    lse, lse_next"),
     ("q' for q in the frozen energies", "energy_pair(batch.state, sigma, alive, q, q_next)",
      "energy_pair(batch.state, sigma, alive, q_next, q_next)"),
     ("next action from step t, not t+1", "a_next = q_all[:, 1:]", "a_next = q_all[:, :t]"),
