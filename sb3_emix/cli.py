@@ -30,12 +30,10 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_emix.emix import DEFAULT_LOG_INTERVAL, EMIX
 from sb3_emix.envs.mpe import mpe2_module_name
 from sb3_emix.policies import MIXERS, SURPRISE_UPDATES
-from sb3_emix.presets import PRESETS, get_preset, make_env, method_name
+from sb3_emix.presets import DEFAULT_TIMESTEPS, PRESETS, get_preset, load_preset_file, make_env, method_name
 from sb3_emix.vec_env import make_team_vec_env, team_env_settings
 
 DEFAULT_PRESET = "simple_spread"
-# Joint env steps for --env without --preset (the default preset's budget).
-DEFAULT_TIMESTEPS = 100_000
 
 
 class CLIError(Exception):
@@ -52,17 +50,34 @@ def _json_object(text: str) -> dict[str, Any]:
     return value
 
 
+def _preset_name(args: argparse.Namespace) -> str | None:
+    """
+    The preset a command runs: ``--preset``, the ``--preset-file``'s name without its
+    extension, :data:`DEFAULT_PRESET`, or ``None`` for ``--env`` alone.
+    """
+    if args.preset_file:
+        return Path(args.preset_file).stem
+    return args.preset or (None if args.env else DEFAULT_PRESET)
+
+
 def _resolve_env(args: argparse.Namespace) -> tuple[dict[str, Any] | None, str, dict[str, Any]]:
     """
     Return the preset used (``None`` for ``--env`` without ``--preset``), the env spec and its
-    kwargs from ``--preset``/``--env``/``--env-kwargs``.
+    kwargs from ``--preset``/``--preset-file``/``--env``/``--env-kwargs``.
     """
-    name = args.preset or (None if args.env else DEFAULT_PRESET)
+    if args.preset and args.preset_file:
+        raise CLIError("give --preset or --preset-file, not both")
+    name = _preset_name(args)
     try:
-        # A custom env gets EMIX's defaults, not the default preset's settings, made for its task.
-        preset = get_preset(name) if name else None
+        if args.preset_file:
+            preset = load_preset_file(args.preset_file)
+        else:
+            # A custom env gets EMIX's defaults, not the default preset's settings, made for its task.
+            preset = get_preset(name) if name else None
     except KeyError as error:
         raise CLIError(error.args[0]) from error
+    except ValueError as error:
+        raise CLIError(str(error)) from error
     env_kwargs = _json_object(args.env_kwargs) if args.env_kwargs else {}
     if args.env:
         # A custom env brings its own kwargs: the preset's belong to the preset's env.
@@ -176,7 +191,7 @@ def plot_learning_curve(out_dir: Path, untrained_mean: float | None = None, titl
 def _run_name(args: argparse.Namespace) -> str:
     if args.env:
         return re.sub(r"[^A-Za-z0-9]+", "_", args.env.rsplit(".", 1)[-1]).strip("_")
-    return args.preset or DEFAULT_PRESET
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", _preset_name(args) or DEFAULT_PRESET)
 
 
 def _env_module(spec: str) -> str:
@@ -202,7 +217,7 @@ def train(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     th.set_num_threads(args.threads)
     preset, spec, env_kwargs = _resolve_env(args)
-    preset_name = args.preset or (None if args.env else DEFAULT_PRESET)
+    preset_name = _preset_name(args)
     if args.timesteps is not None:
         timesteps = args.timesteps
     else:
@@ -218,7 +233,10 @@ def train(args: argparse.Namespace) -> int:
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}
     model_kwargs.update(overrides)
-    settings_source = f"preset {preset_name}" if preset else "EMIX defaults (no --preset)"
+    if args.preset_file:
+        settings_source = f"preset file {args.preset_file}"
+    else:
+        settings_source = f"preset {preset_name}" if preset else "EMIX defaults (no --preset)"
     print(f"Settings: {settings_source}" + (f"; overrides {overrides}" if overrides else ""))
     team_kwargs = dict(preset["team_kwargs"]) if preset else {}
     run_kwargs = {"seed": args.seed, "device": args.device}
@@ -351,6 +369,12 @@ def list_presets(args: argparse.Namespace) -> int:
 def _add_env_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset", help=f"task preset (see `sb3-emix presets`; default {DEFAULT_PRESET}): env and settings"
+    )
+    parser.add_argument(
+        "--preset-file",
+        metavar="FILE",
+        help="a preset in a JSON or YAML file, shaped as sb3_emix.presets.PRESETS (e.g. sb3-emix tune's "
+        "best_preset.json); instead of --preset",
     )
     parser.add_argument(
         "--env", help="'module:callable' returning a PettingZoo ParallelEnv (replaces the preset's env and env kwargs)"

@@ -16,16 +16,38 @@ Keys: ``"env"`` (``"module:callable"`` returning a PettingZoo ParallelEnv), ``"e
 hyperparameters: keyword arguments of :class:`~sb3_emix.EMIX`), ``"timesteps"`` (joint env steps to
 train for) and ``"description"``. Env settings and model settings are apart, as the RL Zoo keeps
 ``n_envs`` and wrappers apart from the hyperparameters.
+
+A preset can also live in a JSON or YAML file of the same shape (:func:`load_preset_file`,
+:func:`save_preset_file`; ``sb3-emix train --preset-file``), e.g. the best trial that
+``sb3-emix tune`` found. Classes (``policy_kwargs``' ``optimizer_class``) are written there as
+``"module:attribute"`` strings.
 """
 
 from __future__ import annotations
 
 import copy
 import importlib
+import inspect
+import json
+import os
+from pathlib import Path
 from typing import Any
 
 import torch as th
 from pettingzoo.utils.env import ParallelEnv
+
+from sb3_emix.emix import EMIX
+from sb3_emix.utils import atomic_save
+
+# Joint env steps of a run whose preset does not say (``--env`` without ``--preset``).
+DEFAULT_TIMESTEPS = 100_000
+# The keys of a preset, in the order a preset file lists them.
+PRESET_KEYS = ("env", "env_kwargs", "team_kwargs", "model_kwargs", "timesteps", "description")
+# EMIX arguments a preset's model_kwargs may not set: the run's own (seed, device, verbose) and
+# the team env's settings, which belong in team_kwargs (one owner per setting).
+NOT_MODEL_KWARGS = ("policy", "env", "seed", "device", "verbose", "_init_setup_model", "n_envs", "num_cpus")
+# The keyword arguments of make_team_vec_env a preset's team_kwargs may set (the CLI sets the copies).
+TEAM_KWARGS = ("black_death", "reward_aggregation")
 
 # The paper's methods as settings of EMIX (docs/algorithm.md, "Ablations").
 METHODS: dict[str, dict[str, Any]] = {
@@ -190,3 +212,140 @@ def make_env(preset_or_spec: str, env_kwargs: dict[str, Any] | None = None) -> P
             "point at its parallel_env constructor instead."
         )
     return env
+
+
+def complete_preset(preset: dict[str, Any]) -> dict[str, Any]:
+    """
+    A copy of ``preset`` with every key of :data:`PRESET_KEYS`: the missing ones get empty
+    kwargs, :data:`DEFAULT_TIMESTEPS` and an empty description.
+
+    :param preset: a dict with at least ``"env"``
+    :return: the completed copy
+    """
+    defaults: dict[str, Any] = {
+        "env_kwargs": {},
+        "team_kwargs": {},
+        "model_kwargs": {},
+        "timesteps": DEFAULT_TIMESTEPS,
+        "description": "",
+    }
+    return {**defaults, **copy.deepcopy(preset)}
+
+
+def _class_path(value: type) -> str:
+    return f"{value.__module__}:{value.__qualname__}"
+
+
+def preset_to_jsonable(value: Any) -> Any:
+    """
+    A preset (or any part of one) as plain JSON values: classes become ``"module:attribute"``
+    strings, which :func:`load_preset_file` imports back; tuples become lists.
+
+    :param value: the preset or a value inside it
+    :return: the JSON-compatible copy
+    """
+    if isinstance(value, dict):
+        return {str(k): preset_to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [preset_to_jsonable(v) for v in value]
+    if isinstance(value, type):
+        return _class_path(value)
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    raise TypeError(f"{value!r} ({type(value).__name__}) cannot be written to a preset file")
+
+
+def _import_classes(value: Any, where: str) -> Any:
+    # Only keys named *_class hold classes (SB3's convention: optimizer_class, replay_buffer_class),
+    # so a string elsewhere (an env id, a mixer name) is never mistaken for an import path.
+    if isinstance(value, dict):
+        out = {}
+        for key, item in value.items():
+            if key.endswith("_class") and isinstance(item, str):
+                spec = item if ":" in item else ":".join(item.rsplit(".", 1))
+                try:
+                    out[key] = load_callable(spec)
+                except (ImportError, AttributeError, ValueError) as error:
+                    raise ValueError(f"{where}.{key}: cannot import {item!r}: {error}") from error
+            else:
+                out[key] = _import_classes(item, f"{where}.{key}")
+        return out
+    return value
+
+
+def _check_kwargs(preset: dict[str, Any], key: str, allowed: list[str], path: Path, hint: str) -> None:
+    kwargs = preset[key]
+    if not isinstance(kwargs, dict):
+        raise ValueError(f"preset file {path}: {key} must be a mapping, got {type(kwargs).__name__}")
+    unknown = sorted(set(kwargs) - set(allowed))
+    if unknown:
+        raise ValueError(f"preset file {path}: {key} has unknown keys {unknown}; {hint}: {', '.join(allowed)}")
+
+
+def load_preset_file(path: str | os.PathLike) -> dict[str, Any]:
+    """
+    Read a preset from a JSON (``.json``) or YAML (``.yaml``/``.yml``, needs PyYAML) file of
+    the same shape as :data:`PRESETS`, and check it: only :data:`PRESET_KEYS`, ``"env"`` given,
+    ``model_kwargs`` only ``EMIX``'s arguments, ``team_kwargs`` only ``make_team_vec_env``'s.
+
+    :param path: the file
+    :return: the preset, completed by :func:`complete_preset`, with classes imported
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise ValueError(f"cannot read preset file {path}: {error.strerror}") from error
+    if path.suffix.lower() in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError as error:
+            raise ValueError(f"preset file {path}: YAML needs PyYAML (pip install pyyaml); or use JSON") from error
+        try:
+            preset = yaml.safe_load(text)
+        except yaml.YAMLError as error:
+            raise ValueError(f"preset file {path} is not valid YAML: {error}") from error
+    else:
+        try:
+            preset = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"preset file {path} is not valid JSON ({error.msg}, line {error.lineno})") from error
+    if not isinstance(preset, dict):
+        raise ValueError(f"preset file {path} must hold a mapping with keys {', '.join(PRESET_KEYS)}")
+    unknown = sorted(set(preset) - set(PRESET_KEYS))
+    if unknown:
+        raise ValueError(f"preset file {path}: unknown keys {unknown}; a preset has {', '.join(PRESET_KEYS)}")
+    if not isinstance(preset.get("env"), str):
+        raise ValueError(f"preset file {path}: 'env' must be a 'module:callable' string, got {preset.get('env')!r}")
+    preset = complete_preset(preset)
+    if not isinstance(preset["env_kwargs"], dict):
+        raise ValueError(f"preset file {path}: env_kwargs must be a mapping")
+    model_args = [n for n in inspect.signature(EMIX.__init__).parameters if n != "self" and n not in NOT_MODEL_KWARGS]
+    _check_kwargs(preset, "model_kwargs", model_args, path, "EMIX's arguments are")
+    _check_kwargs(preset, "team_kwargs", list(TEAM_KWARGS), path, "team settings are")
+    timesteps = preset["timesteps"]
+    if not isinstance(timesteps, int) or isinstance(timesteps, bool) or timesteps < 1:
+        raise ValueError(f"preset file {path}: timesteps must be a positive integer, got {timesteps!r}")
+    preset["model_kwargs"] = _import_classes(preset["model_kwargs"], "model_kwargs")
+    return preset
+
+
+def save_preset_file(preset: dict[str, Any], path: str | os.PathLike) -> Path:
+    """
+    Write ``preset`` to a JSON file (YAML for a ``.yaml``/``.yml`` path) that
+    :func:`load_preset_file` and ``sb3-emix train --preset-file`` read; atomically, so a
+    reader never sees half a file.
+
+    :param preset: a preset dict (classes are written as ``"module:attribute"``)
+    :param path: the file
+    :return: the path written
+    """
+    path = Path(path)
+    data = preset_to_jsonable({key: preset[key] for key in PRESET_KEYS if key in preset})
+    if path.suffix.lower() in (".yaml", ".yml"):
+        import yaml
+
+        text = yaml.safe_dump(data, sort_keys=False)
+    else:
+        text = json.dumps(data, indent=2) + "\n"
+    return atomic_save(path, lambda file: file.write(text.encode()), path.suffix.lstrip(".") or "json")
