@@ -30,7 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_emix.emix import DEFAULT_LOG_INTERVAL, EMIX
 from sb3_emix.envs.mpe import mpe2_module_name
 from sb3_emix.policies import MIXERS, SURPRISE_UPDATES
-from sb3_emix.presets import DEFAULT_TIMESTEPS, PRESETS, get_preset, load_preset_file, make_env, method_name
+from sb3_emix.presets import DEFAULT_TIMESTEPS, METHODS, PRESETS, get_preset, load_preset_file, make_env, method_name
 from sb3_emix.vec_env import make_team_vec_env, team_env_settings
 
 DEFAULT_PRESET = "simple_spread"
@@ -352,6 +352,62 @@ def evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def tune(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix tune``: run, resume or join an Optuna study (:func:`sb3_emix.tune.optimize`).
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    try:
+        from sb3_emix import tune as tuning
+    except ImportError as error:
+        raise CLIError(str(error)) from error
+    from optuna.trial import TrialState
+
+    th.set_num_threads(args.threads)
+    preset, spec, env_kwargs = _resolve_env(args)
+    name = _run_name(args)
+    base = {**(preset or {}), "env": spec, "env_kwargs": env_kwargs}
+    if not preset:
+        base["description"] = f"{spec} with EMIX's defaults"
+    study_name = args.study_name or f"{args.method}_{name}"
+    output = args.output or f"runs/tune_{study_name}"
+    try:
+        study = tuning.optimize(
+            base,
+            method=args.method,
+            search_space=args.search_space,
+            timesteps=args.timesteps,
+            n_trials=args.n_trials,
+            n_jobs=args.n_jobs,
+            timeout=args.timeout,
+            seed=args.seed,
+            sampler=args.sampler,
+            pruner=args.pruner,
+            storage=args.storage,
+            study_name=study_name,
+            output=output,
+            n_evaluations=args.n_evaluations,
+            eval_episodes=args.eval_episodes,
+            heartbeat_interval=args.heartbeat_interval,
+            device=args.device,
+        )
+    except tuning.TuneError as error:
+        raise CLIError(str(error)) from error
+    counts = {state: len(study.get_trials(deepcopy=False, states=(state,))) for state in TrialState}
+    print(
+        f"Study {study.study_name!r}: "
+        + ", ".join(f"{n} {state.name.lower()}" for state, n in counts.items() if n)
+        + f"; reports in {output}"
+    )
+    if counts[TrialState.COMPLETE]:
+        best = study.best_trial
+        print(f"Best trial {best.number}: greedy team return {best.value:.4g} with {best.params}")
+        print(f"Train with it: sb3-emix train --preset-file {Path(output) / 'best_preset.json'}")
+    return 0
+
+
 def list_presets(args: argparse.Namespace) -> int:
     """
     ``sb3-emix presets``: name, env, timesteps and description of each preset.
@@ -391,6 +447,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
     return value
 
 
@@ -461,6 +524,58 @@ def build_parser() -> argparse.ArgumentParser:
     _add_env_options(eval_parser)
     eval_parser.add_argument("--episodes", type=_positive_int, default=20, help="episodes (default 20)")
     eval_parser.set_defaults(func=evaluate)
+
+    tune_parser = commands.add_parser(
+        "tune",
+        help="search hyperparameters with Optuna (one machine or many sharing a database)",
+        description="Run, resume or join an Optuna study; docs/tuning.md explains it. Needs the tune extra "
+        '(from a clone: pip install -e ".[tune]").',
+        epilog=(
+            "examples:\n"
+            "  sb3-emix tune --preset simple_spread --timesteps 20000 --n-trials 16\n"
+            "  sb3-emix tune --preset climbing --method QMIX --search-space space.yaml\n"
+            "  sb3-emix tune --storage postgresql://user:pw@db-host/optuna --study-name spread   # on every machine"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_env_options(tune_parser)
+    tune_parser.add_argument(
+        "--method", choices=list(METHODS), default="EMIX", help="method and its default search space (default EMIX)"
+    )
+    tune_parser.add_argument("--search-space", metavar="FILE", help="YAML or JSON entries laid over the default space")
+    tune_parser.add_argument(
+        "--timesteps", type=_positive_int, help="joint env steps per trial (default: the preset's)"
+    )
+    tune_parser.add_argument(
+        "--n-trials",
+        type=_non_negative_int,
+        default=16,
+        help="trials the study should have in total (default 16); a resumed or shared study runs only the rest",
+    )
+    tune_parser.add_argument(
+        "--n-jobs", type=_positive_int, default=1, help="trials at once in this process (default 1)"
+    )
+    tune_parser.add_argument("--timeout", type=float, help="seconds after which no new trial starts (default: none)")
+    tune_parser.add_argument("--sampler", choices=["tpe", "random", "grid"], default="tpe", help="(default tpe)")
+    tune_parser.add_argument("--pruner", choices=["median", "none"], default="median", help="(default median)")
+    tune_parser.add_argument(
+        "--storage", help="SQLAlchemy URL of the study's database (default: sqlite file study.db in the output folder)"
+    )
+    tune_parser.add_argument("--study-name", help="the study's name in the storage (default <method>_<preset>)")
+    tune_parser.add_argument("--output", help="folder for the reports (default runs/tune_<study name>)")
+    tune_parser.add_argument(
+        "--n-evaluations", type=_positive_int, default=10, help="greedy evaluations per trial (default 10)"
+    )
+    tune_parser.add_argument(
+        "--eval-episodes", type=_positive_int, default=10, help="greedy episodes per evaluation (default 10)"
+    )
+    tune_parser.add_argument(
+        "--heartbeat-interval",
+        type=_positive_int,
+        default=60,
+        help="seconds between a trial's heartbeats; one silent for twice this is retried (default 60)",
+    )
+    tune_parser.set_defaults(func=tune)
 
     presets_parser = commands.add_parser("presets", help="list the task presets")
     presets_parser.set_defaults(func=list_presets)

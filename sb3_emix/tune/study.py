@@ -1,0 +1,336 @@
+"""Run a study: the trial objective, its evaluation callback, samplers, pruners and :func:`optimize`."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import optuna
+from optuna.distributions import CategoricalDistribution
+from optuna.trial import FrozenTrial, TrialState
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_emix.emix import EMIX
+from sb3_emix.presets import complete_preset, get_preset, make_env, method_name, preset_to_jsonable
+from sb3_emix.tune.report import write_reports
+from sb3_emix.tune.space import (
+    EMIX_DEFAULTS,
+    SearchSpace,
+    TuneError,
+    make_search_space,
+    search_space_to_jsonable,
+    suggest,
+    trial_model_kwargs,
+)
+from sb3_emix.tune.storage import DEFAULT_HEARTBEAT_INTERVAL, open_storage, quiet_experimental, shown_url
+from sb3_emix.vec_env import make_team_vec_env
+
+SAMPLERS = ("tpe", "random", "grid")
+PRUNERS = ("median", "none")
+# The RL Zoo's default is 10; 5 random trials before TPE (and before the pruner judges) leaves
+# most of a small study (16 trials) to the model-based sampler.
+N_STARTUP_TRIALS = 5
+# Evaluation episodes come from seeds of their own, apart from the training env's (as in
+# benchmarks/learning.py).
+EVAL_SEED_OFFSET = 10_000
+# Exceptions of a trial that fail that trial only (a setting EMIX rejects, a diverged run);
+# anything else (a bug, Ctrl-C) ends the study.
+TRIAL_ERRORS: tuple[type[Exception], ...] = (ValueError, RuntimeError, FloatingPointError)
+
+
+class TrialEvalCallback(EvalCallback):
+    """
+    Greedy evaluations every ``eval_freq`` steps, each reported to the Optuna trial; stops
+    training when the pruner says so (the RL Zoo's ``TrialEvalCallback``). The evaluation env is
+    reseeded before each evaluation, so every evaluation of every trial plays the same episodes
+    and the values differ by the policy only.
+
+    :param eval_env: a team VecEnv used for evaluations only
+    :param trial: the trial to report to
+    :param n_eval_episodes: episodes per evaluation
+    :param eval_freq: callback calls (env steps, with one env copy) between evaluations
+    :param eval_seed: seed of the evaluation env before every evaluation
+    """
+
+    def __init__(
+        self, eval_env: VecEnv, trial: optuna.Trial, n_eval_episodes: int, eval_freq: int, eval_seed: int
+    ) -> None:
+        super().__init__(eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, deterministic=True, verbose=0)
+        self.trial = trial
+        self.eval_seed = eval_seed
+        self.is_pruned = False
+        self.n_reports = 0
+
+    def _on_step(self) -> bool:
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            self.eval_env.seed(self.eval_seed)
+            continue_training = super()._on_step()
+            # Reported by joint env step (not evaluation index), so the pruner compares trials at
+            # the same training time and the intermediate-values plot reads in steps.
+            self.trial.report(self.last_mean_reward, self.num_timesteps)
+            self.n_reports += 1
+            if self.trial.should_prune():
+                self.is_pruned = True
+                return False
+            return continue_training
+        return True
+
+
+class _StudyFull(Exception):
+    """A trial that started after the study had its trials: it is not run."""
+
+
+def counted_trials(study: optuna.Study, below: int | None = None) -> int:
+    """
+    Trials that count towards the study's ``n_trials``: complete, pruned or running (a failed
+    one is retried or does not count).
+
+    :param study: the study
+    :param below: count only trials numbered below this
+    :return: the count
+    """
+    states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
+    trials = study.get_trials(deepcopy=False, states=states)
+    return sum(1 for t in trials if below is None or t.number < below)
+
+
+class TrialRun(NamedTuple):
+    """
+    How every trial of a study runs.
+
+    :param n_trials: trials the study should have in total
+    :param timesteps: joint env steps per trial
+    :param n_evaluations: greedy evaluations per trial
+    :param eval_episodes: episodes per evaluation
+    :param seed: seed of every trial's model and env
+    :param device: torch device
+    """
+
+    n_trials: int
+    timesteps: int
+    n_evaluations: int
+    eval_episodes: int
+    seed: int
+    device: str
+
+
+class _Objective:
+    """Train one trial's model and return its last greedy evaluation."""
+
+    def __init__(self, preset: dict[str, Any], method: str, space: SearchSpace, run: TrialRun) -> None:
+        self.preset, self.method, self.space, self.run = preset, method, space, run
+
+    def __call__(self, trial: optuna.Trial) -> float:
+        run = self.run
+        # The trial numbers decide who runs when several workers start trials at once: the
+        # first n_trials run, a later one ends at once (a failed trial does not count).
+        if counted_trials(trial.study, below=trial.number) >= run.n_trials:
+            trial.set_user_attr("not_run", f"the study had its {run.n_trials} trials when this one started")
+            raise _StudyFull(f"trial {trial.number} not run: the study has its {run.n_trials} trials")
+        params = {name: suggest(trial, name, d) for name, d in self.space.distributions.items()}
+        params.update(self.space.fixed)
+        model_kwargs = trial_model_kwargs(self.preset["model_kwargs"], self.method, params, run.timesteps)
+        trial.set_user_attr("method", method_name({**EMIX_DEFAULTS, **model_kwargs}))
+        trial.set_user_attr("host", f"{socket.gethostname()}:{os.getpid()}")
+        env_spec, env_kwargs, team_kwargs = self.preset["env"], self.preset["env_kwargs"], self.preset["team_kwargs"]
+        train_env = make_team_vec_env(make_env(env_spec, env_kwargs), **team_kwargs)
+        eval_env = make_team_vec_env(make_env(env_spec, env_kwargs), **team_kwargs)
+        try:
+            model = EMIX("MlpPolicy", train_env, seed=run.seed, device=run.device, verbose=0, **model_kwargs)
+            eval_freq = max(1, run.timesteps // run.n_evaluations)
+            callback = TrialEvalCallback(eval_env, trial, run.eval_episodes, eval_freq, run.seed + EVAL_SEED_OFFSET)
+            model.learn(run.timesteps, callback=callback)
+        finally:
+            train_env.close()
+            eval_env.close()
+        if callback.is_pruned:
+            raise optuna.TrialPruned()
+        if not callback.n_reports:
+            raise RuntimeError(f"no evaluation in {run.timesteps} steps: raise timesteps or n_evaluations")
+        return float(callback.last_mean_reward)
+
+
+class _StopAtNTrials:
+    """After each trial, stop this worker once the study has its ``n_trials``."""
+
+    def __init__(self, n_trials: int) -> None:
+        self.n_trials = n_trials
+
+    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        if counted_trials(study) >= self.n_trials:
+            study.stop()
+
+
+def _make_sampler(name: str, space: SearchSpace, seed: int) -> optuna.samplers.BaseSampler:
+    # Workers that start together must not propose the same settings: each mixes its process and
+    # host into the seed (a trial's training is seeded by the study's seed all the same).
+    sampler_seed = int(np.random.SeedSequence([seed, os.getpid(), *socket.gethostname().encode()]).generate_state(1)[0])
+    if name == "tpe":
+        # constant_liar: running trials count as bad guesses, so parallel workers spread out.
+        with quiet_experimental():
+            return optuna.samplers.TPESampler(n_startup_trials=N_STARTUP_TRIALS, seed=sampler_seed, constant_liar=True)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=sampler_seed)
+    if name == "grid":
+        ranges = [k for k, d in space.distributions.items() if not isinstance(d, CategoricalDistribution)]
+        if ranges:
+            raise TuneError(
+                f"--sampler grid needs every searched parameter as a list of choices; ranges: {', '.join(ranges)}"
+            )
+        return optuna.samplers.GridSampler({k: d.choices for k, d in space.distributions.items()}, seed=sampler_seed)
+    raise TuneError(f"unknown sampler {name!r}; samplers: {', '.join(SAMPLERS)}")
+
+
+def _make_pruner(name: str, timesteps: int) -> optuna.pruners.BasePruner:
+    if name == "median":
+        # As the RL Zoo: judge only after the first third of training, when returns mean something.
+        return optuna.pruners.MedianPruner(n_startup_trials=N_STARTUP_TRIALS, n_warmup_steps=timesteps // 3)
+    if name == "none":
+        return optuna.pruners.NopPruner()
+    raise TuneError(f"unknown pruner {name!r}; pruners: {', '.join(PRUNERS)}")
+
+
+def _check_study_settings(study: optuna.Study, settings: dict[str, Any]) -> None:
+    # Workers of one study must train the same way, or their trials are not comparable (and
+    # Optuna refuses a parameter whose distribution changed).
+    stored = study.user_attrs.get("settings")
+    if stored is None:
+        study.set_user_attr("settings", settings)
+        return
+    differ = sorted(k for k in settings.keys() | stored.keys() if settings.get(k) != stored.get(k))
+    if differ:
+        details = "; ".join(f"{k}: study {stored.get(k)!r}, this run {settings.get(k)!r}" for k in differ)
+        raise TuneError(
+            f"study {study.study_name!r} was created with other settings ({details}); "
+            "run it with its settings or choose another --study-name"
+        )
+
+
+def optimize(
+    preset: str | Mapping[str, Any] = "simple_spread",
+    method: str = "EMIX",
+    search_space: Mapping[str, Any] | str | os.PathLike | None = None,
+    timesteps: int | None = None,
+    n_trials: int = 16,
+    n_jobs: int = 1,
+    timeout: float | None = None,
+    seed: int = 0,
+    sampler: str = "tpe",
+    pruner: str = "median",
+    storage: str | None = None,
+    study_name: str | None = None,
+    output: str | os.PathLike | None = None,
+    n_evaluations: int = 10,
+    eval_episodes: int = 10,
+    heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL,
+    device: str = "cpu",
+    show_progress_bar: bool = True,
+) -> optuna.Study:
+    """
+    Run (or resume, or join) an Optuna study of ``method`` on ``preset`` until it has
+    ``n_trials`` trials, then write its reports (:func:`write_reports`) into ``output``.
+
+    :param preset: a preset name (:data:`~sb3_emix.presets.PRESETS`) or a preset dict, at least
+        ``{"env": "module:callable"}``; its ``model_kwargs`` are the settings not searched
+    :param method: ``"EMIX"``, ``"QMIX"``, ``"TwinQMIX"`` or ``"VDN"``: the method's settings and
+        its default search space (:data:`SEARCH_SPACES`)
+    :param search_space: entries laid over the default space, or a YAML/JSON file of them
+        (:func:`make_search_space`)
+    :param timesteps: joint env steps per trial (default: the preset's)
+    :param n_trials: trials the study should have in total (complete, pruned or running); a
+        resumed study runs only the rest, and several workers share them
+    :param n_jobs: trials run at once in this process (threads, as ``Study.optimize``)
+    :param timeout: stop starting trials after this many seconds (``None``: no limit)
+    :param seed: seed of every trial's model and env (and of the sampler, mixed per worker)
+    :param sampler: ``"tpe"`` (default), ``"random"`` or ``"grid"`` (only lists of choices)
+    :param pruner: ``"median"`` (default) or ``"none"``
+    :param storage: SQLAlchemy URL of the study's database (default: ``study.db`` in ``output``)
+    :param study_name: the study's name in the storage (default ``<method>_<preset>``)
+    :param output: folder for the reports (default ``runs/tune_<study_name>``)
+    :param n_evaluations: greedy evaluations per trial, reported to the pruner; the last is the
+        trial's value
+    :param eval_episodes: episodes per evaluation
+    :param heartbeat_interval: seconds between heartbeats; a trial silent for twice this is
+        retried by the next worker that starts a trial
+    :param device: torch device of the trials
+    :param show_progress_bar: show Optuna's progress bar of trials
+    :return: the study
+    """
+    if isinstance(preset, str):
+        try:
+            preset_name, preset = preset, get_preset(preset)
+        except KeyError as error:
+            raise TuneError(error.args[0]) from error
+    else:
+        preset = complete_preset(dict(preset))
+        preset_name = str(preset["env"]).rsplit(":", 1)[-1]
+    for name, value in (("n_trials", n_trials), ("n_jobs", n_jobs), ("n_evaluations", n_evaluations)):
+        if value < (0 if name == "n_trials" else 1):
+            raise TuneError(f"{name} must be {'>= 0' if name == 'n_trials' else 'positive'}, got {value}")
+    space = make_search_space(method, search_space)
+    timesteps = timesteps or preset["timesteps"]
+    study_name = study_name or f"{method}_{preset_name}"
+    out_dir = Path(output or f"runs/tune_{study_name}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    url = storage or f"sqlite:///{(out_dir / 'study.db').resolve()}"
+    settings = {
+        "env": preset["env"],
+        "env_kwargs": preset["env_kwargs"],
+        "team_kwargs": preset["team_kwargs"],
+        "model_kwargs": preset["model_kwargs"],
+        "method": method,
+        "search_space": search_space_to_jsonable(space),
+        "timesteps": timesteps,
+        "n_evaluations": n_evaluations,
+        "eval_episodes": eval_episodes,
+        "seed": seed,
+        "emix_defaults": EMIX_DEFAULTS,
+    }
+    try:
+        # Stored with the study, so that every worker (and the best preset) reads the same.
+        settings = json.loads(json.dumps(preset_to_jsonable(settings)))
+    except TypeError as error:
+        raise TuneError(f"the preset's settings must be JSON values or classes to be stored: {error}") from error
+    try:
+        # A trial's env must build: check it here, once, rather than fail every trial on it.
+        make_env(preset["env"], preset["env_kwargs"]).close()
+    except (ImportError, AttributeError, TypeError, ValueError) as error:
+        raise TuneError(f"cannot build env {preset['env']!r} with {preset['env_kwargs']}: {error}") from error
+
+    start = time.perf_counter()
+    study_sampler, study_pruner = _make_sampler(sampler, space, seed), _make_pruner(pruner, timesteps)
+    study = optuna.create_study(
+        storage=open_storage(url, heartbeat_interval),
+        study_name=study_name,
+        direction="maximize",
+        sampler=study_sampler,
+        pruner=study_pruner,
+        load_if_exists=True,
+    )
+    _check_study_settings(study, settings)
+    # A trial of a worker that died before this one started is retried now, not after a trial.
+    with quiet_experimental():
+        optuna.storages.fail_stale_trials(study)
+    remaining = n_trials - counted_trials(study)
+    if remaining > 0:
+        run = TrialRun(n_trials, timesteps, n_evaluations, eval_episodes, seed, device)
+        with quiet_experimental():
+            study.optimize(
+                _Objective(preset, method, space, run),
+                n_trials=remaining,
+                timeout=timeout,
+                n_jobs=n_jobs,
+                catch=(*TRIAL_ERRORS, _StudyFull),
+                callbacks=[_StopAtNTrials(n_trials)],
+                gc_after_trial=True,
+                show_progress_bar=show_progress_bar,
+            )
+    write_reports(study, out_dir, wall_time_s=time.perf_counter() - start, storage_url=shown_url(url))
+    return study

@@ -1,0 +1,320 @@
+"""``sb3-emix tune`` on Optuna storages.
+
+Tiny budgets on the climbing matrix game (one-step episodes), SQLite files in tmp_path; the
+PostgreSQL variant runs when ``SB3_EMIX_TEST_POSTGRES_URL`` names a database it may fill.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from sb3_emix import cli
+from sb3_emix.cli import main
+from sb3_emix.presets import METHODS, get_preset, load_preset_file
+from sb3_emix.tune import (
+    PRUNERS,
+    SAMPLERS,
+    SEARCH_SPACES,
+    TuneError,
+    make_search_space,
+    open_storage,
+    optimize,
+    trial_model_kwargs,
+)
+from sb3_emix.tune.space import EMIX_DEFAULTS
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+# A trial of a few seconds: 400 one-step episodes, two evaluations of two episodes.
+TINY = ["--preset", "climbing", "--timesteps", "400", "--n-evaluations", "2", "--eval-episodes", "2"]
+TINY_KWARGS = dict(timesteps=400, n_evaluations=2, eval_episodes=2, show_progress_bar=False)
+POSTGRES_URL = os.environ.get("SB3_EMIX_TEST_POSTGRES_URL")
+
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+def tune_worker(*args: str) -> subprocess.Popen:
+    """``sb3-emix tune`` in a process of its own, as a worker on another machine would be."""
+    argv = [sys.executable, "-m", "sb3_emix.cli", "tune", *TINY, *args]
+    return subprocess.Popen(argv, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def finished(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    return study.get_trials(states=(TrialState.COMPLETE, TrialState.PRUNED))
+
+
+def assert_two_workers_share_the_trials(url: str, study_name: str, tmp_path: Path) -> None:
+    n_trials = 6
+    workers = [
+        tune_worker("--n-trials", str(n_trials), "--storage", url, "--study-name", study_name, "--output", str(out))
+        for out in (tmp_path / "a", tmp_path / "b")
+    ]
+    for worker in workers:
+        output, _ = worker.communicate(timeout=600)
+        assert worker.returncode == 0, output
+    study = optuna.load_study(study_name=study_name, storage=url)
+    done = finished(study)
+    # n_trials is the study's total, shared: not n_trials per worker.
+    assert len(done) == n_trials
+    assert not study.get_trials(states=(TrialState.RUNNING, TrialState.WAITING))
+    assert len({t.number for t in done}) == n_trials
+    # Workers started together propose different settings (their samplers are seeded apart).
+    assert len({json.dumps(t.params, sort_keys=True) for t in done}) == n_trials
+    for out in (tmp_path / "a", tmp_path / "b"):
+        assert load_preset_file(out / "best_preset.json")["env"] == "sb3_emix.envs:climbing_game"
+
+
+def test_two_workers_on_one_sqlite_study_run_n_trials_between_them_and_none_twice(tmp_path):
+    assert_two_workers_share_the_trials(f"sqlite:///{tmp_path / 'study.db'}", "shared", tmp_path)
+
+
+@pytest.mark.skipif(not POSTGRES_URL, reason="set SB3_EMIX_TEST_POSTGRES_URL to a PostgreSQL database URL")
+def test_two_workers_on_one_postgresql_study_run_n_trials_between_them_and_none_twice(tmp_path):
+    # A fresh study name per run: the database outlives the test.
+    assert_two_workers_share_the_trials(POSTGRES_URL, f"test-{uuid.uuid4().hex[:8]}", tmp_path)
+
+
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+def test_a_worker_killed_mid_trial_leaves_the_study_usable_and_its_trial_retried(tmp_path):
+    url, heartbeat = f"sqlite:///{tmp_path / 'study.db'}", 1
+    # Long enough to be caught mid-trial: 4 evaluations over 1200 steps.
+    longer = ["--timesteps", "1200", "--n-evaluations", "4", "--heartbeat-interval", str(heartbeat)]
+    common = ["--storage", url, "--study-name", "kill", "--output", str(tmp_path / "out"), *longer]
+    victim = tune_worker("--n-trials", "2", *common)
+    storage = open_storage(url)  # retries the table creation it may race the worker to
+    deadline = time.monotonic() + 300
+    running = None
+    while running is None:
+        assert victim.poll() is None and time.monotonic() < deadline, victim.communicate()[0]
+        time.sleep(0.1)
+        try:
+            trials = optuna.load_study(study_name="kill", storage=storage).get_trials(states=(TrialState.RUNNING,))
+        except KeyError:  # the worker has not created the study yet
+            continue
+        # One evaluation reported: the trial is under way and its heartbeat is recorded.
+        running = next((t for t in trials if t.intermediate_values), None)
+    victim.send_signal(signal.SIGKILL)
+    victim.communicate()
+    # The storage judges a trial dead once its heartbeat is older than the grace period.
+    time.sleep(2 * heartbeat + 1)
+
+    survivor = tune_worker("--n-trials", "2", *common)
+    output, _ = survivor.communicate(timeout=600)
+    assert survivor.returncode == 0, output
+    study = optuna.load_study(study_name="kill", storage=url)
+    assert study.trials[running.number].state == TrialState.FAIL
+    retried = optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number
+    retries = [t for t in study.trials if retried(t) == running.number]
+    assert len(retries) == 1 and retries[0].state == TrialState.COMPLETE
+    assert retries[0].params == running.params
+    # The killed trial does not count: the study still ends with its two trials.
+    assert len(finished(study)) == 2
+
+
+def test_a_resumed_study_continues_its_trial_count(tmp_path):
+    kwargs = dict(output=tmp_path, study_name="resume", seed=3, **TINY_KWARGS)
+    study = optimize("climbing", n_trials=2, **kwargs)
+    assert [t.number for t in finished(study)] == [0, 1]
+    # The same command with a higher total runs only the trials missing, numbered on.
+    study = optimize("climbing", n_trials=3, **kwargs)
+    assert [t.number for t in finished(study)] == [0, 1, 2]
+    # Run again with the total reached, it trains nothing and rewrites the reports.
+    (tmp_path / "trials.csv").unlink()
+    study = optimize("climbing", n_trials=3, **kwargs)
+    assert len(study.trials) == 3
+    assert (tmp_path / "trials.csv").read_text().count("\n") == 4  # header and three trials
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
+def test_a_trial_started_once_the_study_has_its_trials_is_not_run(tmp_path):
+    # Two workers that finish a trial at the same moment may each start one more: the trial
+    # numbers decide, and the later trial ends without training.
+    from sb3_emix.tune.study import TrialRun, _Objective, _StudyFull
+
+    study = optimize("climbing", n_trials=0, output=tmp_path, **TINY_KWARGS)
+    first, second = study.ask(), study.ask()  # the first still running
+    run = TrialRun(n_trials=1, timesteps=400, n_evaluations=2, eval_episodes=2, seed=0, device="cpu")
+    objective = _Objective(get_preset("climbing"), "EMIX", make_search_space("EMIX"), run)
+    with pytest.raises(_StudyFull):
+        objective(second)
+    assert second.params == {} and "not_run" in second.user_attrs
+    assert isinstance(objective(first), float)
+
+
+def test_a_study_refuses_a_worker_with_other_settings(tmp_path, monkeypatch):
+    kwargs = dict(output=tmp_path, study_name="settings", **TINY_KWARGS)
+    optimize("climbing", n_trials=0, **kwargs)
+    with pytest.raises(TuneError, match=r"other settings \(timesteps: study 400, this run 500"):
+        optimize("climbing", n_trials=0, **{**kwargs, "timesteps": 500})
+    # A worker whose EMIX has another default would train differently from the others.
+    monkeypatch.setitem(EMIX_DEFAULTS, "gamma", 0.5)
+    with pytest.raises(TuneError, match=r"other settings \(emix_defaults: "):
+        optimize("climbing", n_trials=0, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "name, text, message",
+    [
+        (
+            "space.yaml",
+            "lr: {type: float, low: 1.0e-4, high: 1.0e-3}",
+            r"unknown parameter 'lr'; allowed: learning_rate",
+        ),
+        ("space.yaml", "batch_size: {type: integer, low: 8, high: 64}", r"batch_size: type must be one of float, int"),
+        ("space.yaml", "learning_rate: {type: float, low: 0.1, high: 0.01}", r"low \(0.1\) must not exceed high"),
+        ("space.yaml", "learning_rate: {type: float, low: 0, high: 0.01, log: true}", r"log needs low > 0"),
+        ("space.yaml", "learning_rate: {type: float, lo: 0.1, high: 0.2}", r"unknown fields \['lo'\].*allowed: high"),
+        ("space.yaml", "mixer: [qmix, attention]", r"'attention' is not allowed for mixer; allowed: qmix, vdn"),
+        ("space.yaml", "gamma: {type: float, low: high, high: 1}", r"gamma: low must be a number, got 'high'"),
+        ("space.yaml", "learning_rate: [1, 2", r"cannot be parsed"),
+        ("space.json", '{"beta": {"type": "categorical", "choices": []}}', r"choices must be a non-empty list"),
+        ("space.json", "[1, 2]", r"must hold a mapping"),
+    ],
+)
+def test_a_bad_search_space_file_exits_2_naming_the_bad_entry_and_what_is_allowed(
+    tmp_path, capsys, name, text, message
+):
+    path = tmp_path / name
+    path.write_text(text)
+    assert main(["tune", *TINY, "--search-space", str(path), "--output", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"sb3-emix: error: search-space file {path}") and err.count("\n") == 1, err
+    assert __import__("re").search(message, err), err
+    assert not (tmp_path / "out" / "study.db").exists()  # checked before a storage is opened
+
+
+@pytest.mark.parametrize(
+    "url, reason",
+    [
+        ("sqlite:////nonexistent-folder/study.db", "unable to open database file"),
+        # Refused at once, or, where no PostgreSQL driver is installed, that said instead.
+        ("postgresql://user:secret@127.0.0.1:1/optuna", ""),
+        ("postgresql+pg8000://user:secret@127.0.0.1:1/optuna", "its database driver pg8000 is not installed"),
+        ("nosuchdb://x", "nosuchdb"),
+    ],
+)
+def test_an_unreachable_storage_exits_2_with_one_line(tmp_path, capsys, url, reason):
+    assert main(["tune", *TINY, "--storage", url, "--output", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sb3-emix: error: cannot open storage ") and err.count("\n") == 1, err
+    assert reason in err and "Traceback" not in err
+    assert "secret" not in err  # the password stays out of logs
+
+
+def test_the_best_preset_written_by_tune_trains_with_train_preset_file(tmp_path, capsys):
+    space = tmp_path / "space.json"
+    # A fixed value, a policy setting and exploration_fraction all reach the preset.
+    space.write_text(json.dumps({"gamma": 0.9, "mixer_embed_dim": [8], "exploration_fraction": [0.5]}))
+    out = tmp_path / "tune"
+    assert main(["tune", *TINY, "--n-trials", "2", "--search-space", str(space), "--output", str(out)]) == 0
+    for name in ("trials.csv", "best_preset.json", "optimization_history.png", "param_importances.png"):
+        assert (out / name).is_file(), name
+    study = optuna.load_study(study_name="EMIX_climbing", storage=f"sqlite:///{(out / 'study.db').resolve()}")
+    best = study.best_trial
+    preset = load_preset_file(out / "best_preset.json")
+    assert preset["timesteps"] == 400 and preset["team_kwargs"] == {"reward_aggregation": "mean"}
+    # The reading of the surprise term the beta was tuned under stays with it.
+    assert preset["model_kwargs"]["surprise_update"] == EMIX_DEFAULTS["surprise_update"]
+
+    run = tmp_path / "run"
+    assert (
+        main(["train", "--preset-file", str(out / "best_preset.json"), "--eval-episodes", "2", "--output", str(run)])
+        == 0
+    )
+    summary = json.loads((run / "summary.json").read_text())
+    settings = summary["settings"]["model_settings"]
+    assert summary["timesteps"] == 400 and summary["settings_source"].startswith("preset file")
+    assert settings["learning_rate"] == best.params["learning_rate"]
+    assert settings["beta"] == best.params["beta"] and settings["n_target_mixers"] == best.params["n_target_mixers"]
+    assert settings["gamma"] == 0.9 and settings["exploration_steps"] == 200
+    assert settings["policy_kwargs"]["mixer_embed_dim"] == 8
+    assert summary["settings"]["team_settings"]["reward_aggregation"] == "mean"
+
+
+def test_preset_file_errors_exit_2_with_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"env": "sb3_emix.envs:climbing_game", "model_kwargs": {"lr": 0.1}}))
+    assert main(["train", "--preset-file", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "model_kwargs has unknown keys ['lr']" in err and "learning_rate" in err and err.count("\n") == 1
+    assert main(["train", "--preset", "climbing", "--preset-file", str(bad)]) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+def test_optimization_history_and_importances_need_complete_trials(tmp_path):
+    # One trial: no importances (they compare trials), the rest written.
+    optimize("climbing", n_trials=1, output=tmp_path, **TINY_KWARGS)
+    assert (tmp_path / "optimization_history.png").is_file()
+    assert not (tmp_path / "param_importances.png").exists()
+
+
+def test_search_space_overrides_drop_fix_and_replace_entries():
+    space = make_search_space("EMIX", {"beta": None, "gamma": 0.95, "batch_size": [8, 16], "n_target_mixers": 3})
+    assert "beta" not in space.distributions and "n_target_mixers" not in space.distributions
+    assert space.fixed == {"gamma": 0.95, "n_target_mixers": 3}
+    assert space.distributions["batch_size"].choices == (8, 16)
+    with pytest.raises(TuneError, match="exploration_fraction or exploration_steps"):
+        make_search_space("EMIX", {"exploration_steps": 1000})
+
+
+def test_each_method_searches_its_space_and_keeps_its_settings():
+    # A QMIX study tunes QMIX: beta and the target mixers stay the method's.
+    for method in ("QMIX", "TwinQMIX", "VDN"):
+        assert not {"beta", "n_target_mixers"} & set(SEARCH_SPACES[method])
+    assert "mixer_embed_dim" not in SEARCH_SPACES["VDN"]  # a sum has no embedding
+    kwargs = trial_model_kwargs({"policy_kwargs": {"optimizer_class": "x"}}, "VDN", {"exploration_fraction": 0.25}, 800)
+    assert kwargs == {**METHODS["VDN"], "exploration_steps": 200, "policy_kwargs": {"optimizer_class": "x"}}
+
+
+def test_grid_sampler_needs_lists_of_choices(tmp_path):
+    with pytest.raises(TuneError, match="--sampler grid needs.*learning_rate"):
+        optimize("climbing", sampler="grid", output=tmp_path, **TINY_KWARGS)
+    space = {name: None for name in SEARCH_SPACES["EMIX"]} | {"batch_size": [8, 16]}
+    study = optimize("climbing", sampler="grid", search_space=space, n_trials=5, output=tmp_path, **TINY_KWARGS)
+    # The grid has two cells: the study ends there, whatever n_trials says.
+    assert sorted(t.params["batch_size"] for t in finished(study)) == [8, 16]
+
+
+def test_tune_without_optuna_says_how_to_install_it(monkeypatch, capsys):
+    import sb3_emix
+
+    monkeypatch.setitem(sys.modules, "optuna", None)
+    for name in [m for m in sys.modules if m.startswith("sb3_emix.tune")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.delattr(sb3_emix, "tune")  # else the import finds the package's attribute
+    assert main(["tune"]) == 2
+    assert 'needs Optuna: from a clone of sb3-emix, pip install -e ".[tune]"' in capsys.readouterr().err
+
+
+def test_the_command_line_offers_the_modules_samplers_pruners_and_methods():
+    tune_help = cli.build_parser()._subparsers._group_actions[0].choices["tune"]
+    choices = {a.dest: a.choices for a in tune_help._actions if a.choices}
+    assert choices["sampler"] == list(SAMPLERS) and choices["pruner"] == list(PRUNERS)
+    assert choices["method"] == list(METHODS) == list(SEARCH_SPACES)
+
+
+def test_open_storage_retries_the_table_creation_race_of_workers_started_together(tmp_path):
+    url = f"sqlite:///{tmp_path / 'race.db'}"
+    # Each process imports, says so, and opens the storage when released: all at the same moment.
+    script = "import sys\nfrom sb3_emix.tune import open_storage\nprint(flush=True)\nsys.stdin.readline()\n"
+    script += f"open_storage({url!r})"
+    pipes = dict(stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    processes = [subprocess.Popen([sys.executable, "-c", script], env=ENV, **pipes) for _ in range(6)]
+    for process in processes:
+        process.stdout.readline()
+    for process in processes:
+        process.stdin.write("go\n")
+        process.stdin.flush()
+    assert [p.wait(timeout=300) for p in processes] == [0] * 6
+    assert open_storage(url).get_all_studies() == []
