@@ -3,11 +3,19 @@
     python benchmarks/learning.py --seeds 0 1 2 --jobs 2
     python benchmarks/learning.py --timesteps 100000 rware-tiny-2ag=500000 --resume
     python benchmarks/learning.py --plot-only
+    python benchmarks/learning.py --storage postgresql://user:pw@host/optuna --study-name grid   # on every machine
 
 The four methods are settings of the same :class:`~sb3_emix.EMIX` class (see :data:`sb3_emix.presets.METHODS`),
 trained on each task with its preset's env and ``model_kwargs`` (:mod:`sb3_emix.presets`), the
 method's ``beta``, ``n_target_mixers`` and ``mixer`` taking precedence. Each run (task, method,
 seed) is one process with one torch thread.
+
+With ``--storage URL`` (any SQLAlchemy URL Optuna takes; needs the ``tune`` extra) the same grid
+is a shared Optuna study: each cell (task, method, seed) is a queued trial, each machine running
+the command is a worker that takes queued cells, and Optuna hands a queued trial to exactly one
+worker. A worker that dies stops its heartbeat and its cell is queued again. A finished run's
+rows are kept in its trial, so every machine, including one that ran nothing
+(``--plot-only --storage URL``), writes the same per-run CSVs, plots and table.
 
 Written in ``--out``:
 
@@ -37,10 +45,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import multiprocessing
+import os
 import shlex
 import signal
+import socket
 import sys
 import time
 import traceback
@@ -674,6 +685,238 @@ def write_results_md(
     return table
 
 
+def cell_key(task: str, method: str, seed: int) -> str:
+    """
+    The name of a grid cell in a shared study (the trial's ``cell`` user attribute).
+
+    :param task: preset name
+    :param method: method name
+    :param seed: seed
+    :return: ``"<task>/<method>/seed<seed>"``
+    """
+    return f"{task}/{method}/seed{seed}"
+
+
+def grid_settings(specs: Sequence[RunSpec]) -> dict[str, Any]:
+    """
+    What a shared study's cells are and how they train; every worker of the study must agree.
+
+    :param specs: the runs of the grid
+    :return: tasks, methods, seeds and, per task, budget and evaluation settings
+    """
+    return {
+        "tasks": list(dict.fromkeys(s.task for s in specs)),
+        "methods": list(dict.fromkeys(s.method for s in specs)),
+        "seeds": list(dict.fromkeys(s.seed for s in specs)),
+        "timesteps": {s.task: s.timesteps for s in specs},
+        "eval_every": {s.task: s.eval_every for s in specs},
+        "eval_episodes": specs[0].eval_episodes if specs else None,
+    }
+
+
+def open_grid_study(url: str, study_name: str, specs: Sequence[RunSpec], heartbeat_interval: int) -> Any:
+    """
+    Create or load the shared study of ``specs``, and check that it holds the same grid.
+
+    :param url: SQLAlchemy URL of the storage
+    :param study_name: the study's name
+    :param specs: the grid's runs
+    :param heartbeat_interval: seconds between a running cell's heartbeats
+    :return: the ``optuna.Study``
+    """
+    import optuna
+
+    from sb3_emix.tune import TuneError, open_storage
+
+    study = optuna.create_study(
+        storage=open_storage(url, heartbeat_interval), study_name=study_name, direction="maximize", load_if_exists=True
+    )
+    grid = json.loads(json.dumps(grid_settings(specs)))  # as the storage gives it back
+    stored = study.user_attrs.get("grid")
+    if stored is None:
+        study.set_user_attr("grid", grid)
+    elif stored != grid:
+        differ = sorted(k for k in grid if grid[k] != stored.get(k))
+        raise TuneError(
+            f"study {study_name!r} holds another grid ({'; '.join(f'{k}: {stored.get(k)}' for k in differ)}); "
+            "run it with its arguments or choose another --study-name"
+        )
+    return study
+
+
+def enqueue_missing_cells(study: Any, specs: Sequence[RunSpec]) -> int:
+    """
+    Queue every cell that has no complete, running or queued trial (new cells, and cells whose
+    run raised, which are retried as ``--resume`` retries them). A dead worker's running cell is
+    failed first, and queued again by the storage's retry callback.
+
+    :param study: the shared study
+    :param specs: the grid's runs
+    :return: the number of cells queued
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    from sb3_emix.tune.storage import quiet_experimental
+
+    with quiet_experimental():
+        optuna.storages.fail_stale_trials(study)
+    states = (TrialState.COMPLETE, TrialState.RUNNING, TrialState.WAITING)
+    claimed = {t.user_attrs.get("cell") for t in study.get_trials(deepcopy=False, states=states)}
+    queued = 0
+    for spec in specs:
+        key = cell_key(spec.task, spec.method, spec.seed)
+        if key not in claimed:
+            study.enqueue_trial({"task": spec.task, "method": spec.method, "seed": spec.seed}, user_attrs={"cell": key})
+            queued += 1
+    return queued
+
+
+class CellNotRun(Exception):
+    """A trial that does not run its cell: the queue was empty, or another trial has the cell."""
+
+
+class CellObjective:
+    """
+    The objective of a shared grid study: run the trial's cell (:func:`run_one`), keep its rows
+    in the trial and return its final greedy return.
+
+    :param specs: the grid's runs
+    :param command: this worker's command line, kept with each trial for ``results.md``
+    """
+
+    def __init__(self, specs: Sequence[RunSpec], command: str) -> None:
+        self.specs = {cell_key(s.task, s.method, s.seed): s for s in specs}
+        self.grid = grid_settings(specs)
+        self.command = command
+
+    def __call__(self, trial: Any) -> float:
+        from optuna.trial import TrialState
+
+        key = trial.user_attrs.get("cell")
+        if key is None:
+            # Another worker took the last queued cell between this worker's check and its ask.
+            raise CellNotRun("no queued cell left")
+        # Two workers queueing the same missing cell at once make two trials of it. Queued trials
+        # are handed out lowest number first, so the later one finds the earlier running (or
+        # done) and stands down: each cell runs once.
+        others = trial.study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.COMPLETE))
+        earlier = [
+            t.number
+            for t in others
+            if t.user_attrs.get("cell") == key
+            and t.number != trial.number
+            and (t.state == TrialState.COMPLETE or t.number < trial.number)
+        ]
+        if earlier:
+            trial.set_user_attr("duplicate_of", earlier[0])
+            raise CellNotRun(f"{key} is trial {earlier[0]}'s")
+        spec = self.specs[key]
+        trial.suggest_categorical("task", self.grid["tasks"])
+        trial.suggest_categorical("method", self.grid["methods"])
+        trial.suggest_categorical("seed", self.grid["seeds"])
+        trial.set_user_attr("host", f"{socket.gethostname()}:{os.getpid()}")
+        trial.set_user_attr("command", self.command)
+        try:
+            final = run_one(spec)
+        except Exception as error:
+            trial.set_user_attr("error", "".join(traceback.format_exception_only(type(error), error)).strip())
+            raise
+        with spec.csv_path.open(newline="") as file:
+            trial.set_user_attr("rows", list(csv.DictReader(file)))
+        return float(final["eval_return_mean"])
+
+
+def _stop_when_queue_is_empty(study: Any, trial: Any) -> None:
+    from optuna.trial import TrialState
+
+    if not study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+        study.stop()
+
+
+def grid_worker(url: str, study_name: str, specs: Sequence[RunSpec], heartbeat_interval: int, command: str) -> None:
+    """
+    One worker of a shared grid: queue the missing cells, then run queued cells until none is left.
+
+    :param url: SQLAlchemy URL of the storage
+    :param study_name: the study's name
+    :param specs: the grid's runs
+    :param heartbeat_interval: seconds between a running cell's heartbeats
+    :param command: the command line, kept with each trial
+    """
+    from optuna.trial import TrialState
+
+    from sb3_emix.tune.storage import quiet_experimental
+
+    study = open_grid_study(url, study_name, specs, heartbeat_interval)
+    enqueue_missing_cells(study, specs)
+    if study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+        with quiet_experimental():
+            # A failed run fails its trial only, as one failed run does not stop run_all.
+            study.optimize(CellObjective(specs, command), callbacks=[_stop_when_queue_is_empty], catch=(Exception,))
+
+
+def export_grid(study: Any, out_dir: Path) -> tuple[list[tuple[str, str]], list[str]]:
+    """
+    Write every complete cell of a shared study to its per-run CSV in ``out_dir``.
+
+    :param study: the shared study
+    :param out_dir: the benchmark's output folder
+    :return: the cells that failed and have no complete trial, each with its error, and the
+        command lines the trials were run with
+    """
+    from optuna.trial import TrialState
+
+    done: set[str] = set()
+    commands: list[str] = []
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        rows = trial.user_attrs["rows"]
+        path = run_csv_path(out_dir, trial.params["task"], trial.params["method"], trial.params["seed"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        part = path.with_suffix(".csv.part")
+        with part.open("w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=CSV_FIELDS)
+            writer.writeheader()
+            writer.writerows(rows)
+        part.replace(path)
+        done.add(trial.user_attrs["cell"])
+        if trial.user_attrs.get("command") not in commands:
+            commands.append(trial.user_attrs.get("command"))
+    failures = {
+        t.user_attrs["cell"]: t.user_attrs["error"]
+        for t in study.get_trials(deepcopy=False, states=(TrialState.FAIL,))
+        if "error" in t.user_attrs and t.user_attrs["cell"] not in done
+    }
+    return sorted(failures.items()), [c for c in commands if c]
+
+
+def run_grid(
+    url: str, study_name: str, specs: Sequence[RunSpec], jobs: int, heartbeat_interval: int, command: str
+) -> None:
+    """
+    Run ``jobs`` workers of the shared grid on this machine (in this process for one).
+
+    :param url: SQLAlchemy URL of the storage
+    :param study_name: the study's name
+    :param specs: the grid's runs
+    :param jobs: worker processes
+    :param heartbeat_interval: seconds between a running cell's heartbeats
+    :param command: the command line, kept with each trial
+    """
+    args = (url, study_name, specs, heartbeat_interval, command)
+    if jobs == 1:
+        grid_worker(*args)
+        return
+    # Separate processes, each its own Optuna worker with its own heartbeat: a killed one loses
+    # only its cell, which the storage queues again.
+    context = multiprocessing.get_context("spawn")
+    workers = [context.Process(target=grid_worker, args=args) for _ in range(jobs)]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+
+
 def parse_timesteps(tokens: Sequence[str] | None, tasks: Sequence[str]) -> dict[str, int]:
     """
     The budget of every task from ``--timesteps``: ``N`` for all, ``task=N`` for one.
@@ -728,6 +971,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel, one process each")
     parser.add_argument("--resume", action="store_true", help="skip runs whose CSV is complete")
     parser.add_argument("--plot-only", action="store_true", help="only rebuild learning.csv, plots and results.md")
+    parser.add_argument(
+        "--storage",
+        help="Optuna storage URL (sqlite:///grid.db, postgresql://...): run as a worker of a grid shared by "
+        "every machine given the same URL and study (the storage knows what is done: no --resume needed); "
+        "with --plot-only, write the CSVs and plots from it",
+    )
+    parser.add_argument("--study-name", default="learning", help="the shared grid's study name in --storage")
+    parser.add_argument(
+        "--heartbeat-interval",
+        type=int,
+        default=60,
+        help="with --storage: seconds between a run's heartbeats; a run silent for twice this is queued again",
+    )
     return parser
 
 
@@ -744,7 +1000,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     unknown = [t for t in args.tasks if t not in PRESETS]
     if unknown:
         parser.error(f"unknown tasks {unknown}; presets: {', '.join(PRESETS)}")
-    for name in ("eval_every", "eval_episodes", "jobs"):
+    for name in ("eval_every", "eval_episodes", "jobs", "heartbeat_interval"):
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1, got {value}")
@@ -757,25 +1013,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands_path = out_dir / "commands.txt"
 
     failures: list[tuple[RunSpec, str]] = []
+    # Within a task, seed by seed: an interrupted benchmark has every method on its first seeds.
+    specs = [
+        RunSpec(
+            task,
+            method,
+            seed,
+            budgets[task],
+            args.eval_every or max(1, budgets[task] // 20),
+            args.eval_episodes,
+            str(out_dir),
+        )
+        for task in args.tasks
+        for seed in args.seeds
+        for method in args.methods
+    ]
+    command = shlex.join(["python", *sys.argv]) if argv is None else shlex.join(argv)
+    if args.storage:
+        return _main_with_storage(args, specs, command, out_dir)
     if not args.plot_only:
-        command = shlex.join(["python", *sys.argv]) if argv is None else shlex.join(argv)
         with commands_path.open("a") as file:
             file.write(command + "\n")
-        # Within a task, seed by seed: an interrupted benchmark has every method on its first seeds.
-        specs = [
-            RunSpec(
-                task,
-                method,
-                seed,
-                budgets[task],
-                args.eval_every or max(1, budgets[task] // 20),
-                args.eval_episodes,
-                str(out_dir),
-            )
-            for task in args.tasks
-            for seed in args.seeds
-            for method in args.methods
-        ]
         todo = [s for s in specs if not (args.resume and is_complete(s))]
         if len(todo) < len(specs):
             print(f"--resume: {len(specs) - len(todo)} of {len(specs)} runs are complete and skipped")
@@ -788,18 +1046,74 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 130
         print(f"Benchmark wall time {time.perf_counter() - start:.0f} s", flush=True)
 
-    rows = collect_rows(out_dir, args.tasks, args.methods, args.seeds)
-    if not rows:
-        print(f"No complete runs in {out_dir} for these tasks, methods and seeds.")
+    if not write_reports(out_dir, args.tasks, args.methods, args.seeds):
         return 1
-    write_combined_csv(rows, out_dir / "learning.csv")
-    plot_results(rows, out_dir, args.tasks, args.methods)
-    commands = commands_path.read_text().splitlines() if commands_path.exists() else []
-    table = write_results_md(rows, out_dir / "results.md", args.tasks, args.methods, args.seeds, commands)
-    print(table)
-    print(f"Written: {out_dir}/learning.csv, learning_<task>.png, energy_ratio.png, results.md")
     for spec, message in failures:
         print(f"FAILED: {spec.label}: {message}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def write_reports(
+    out_dir: Path,
+    tasks: Sequence[str],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    extra_commands: Sequence[str] = (),
+) -> bool:
+    """
+    Write ``learning.csv``, the plots and ``results.md`` from the complete per-run CSVs in ``out_dir``.
+
+    :param out_dir: the benchmark's output folder
+    :param tasks: preset names
+    :param methods: method names
+    :param seeds: seeds
+    :param extra_commands: command lines not in ``commands.txt`` (other machines' workers)
+    :return: whether there was any complete run to report
+    """
+    rows = collect_rows(out_dir, tasks, methods, seeds)
+    if not rows:
+        print(f"No complete runs in {out_dir} for these tasks, methods and seeds.")
+        return False
+    write_combined_csv(rows, out_dir / "learning.csv")
+    plot_results(rows, out_dir, tasks, methods)
+    commands_path = out_dir / "commands.txt"
+    commands = commands_path.read_text().splitlines() if commands_path.exists() else []
+    commands += [c for c in extra_commands if c not in commands]
+    table = write_results_md(rows, out_dir / "results.md", tasks, methods, seeds, commands)
+    print(table)
+    print(f"Written: {out_dir}/learning.csv, learning_<task>.png, energy_ratio.png, results.md")
+    return True
+
+
+def _main_with_storage(args: argparse.Namespace, specs: Sequence[RunSpec], command: str, out_dir: Path) -> int:
+    """``main`` with ``--storage``: run this machine's workers of the shared grid, then report from the storage."""
+    try:
+        from sb3_emix.tune import TuneError
+        from sb3_emix.tune.storage import shown_url
+    except ImportError as error:
+        print(f"learning.py: error: --storage {error}", file=sys.stderr)
+        return 2
+    # The command is kept in the storage and in results.md: never with the database password.
+    command = command.replace(args.storage, shown_url(args.storage))
+    try:
+        if not args.plot_only:
+            print(f"Worker of study {args.study_name!r} ({len(specs)} cells), {args.jobs} process(es)", flush=True)
+            start = time.perf_counter()
+            try:
+                run_grid(args.storage, args.study_name, specs, args.jobs, args.heartbeat_interval, command)
+            except KeyboardInterrupt:
+                print("Interrupted: the interrupted cells are failed in the storage and queued again by the next run.")
+                return 130
+            print(f"Worker wall time {time.perf_counter() - start:.0f} s", flush=True)
+        study = open_grid_study(args.storage, args.study_name, specs, args.heartbeat_interval)
+    except TuneError as error:
+        print(f"learning.py: error: {error}", file=sys.stderr)
+        return 2
+    failures, commands = export_grid(study, out_dir)
+    if not write_reports(out_dir, args.tasks, args.methods, args.seeds, commands):
+        return 1
+    for cell, message in failures:
+        print(f"FAILED: {cell}: {message}", file=sys.stderr)
     return 1 if failures else 0
 
 

@@ -1,4 +1,4 @@
-"""``sb3-emix tune`` on Optuna storages.
+"""``sb3-emix tune`` and the shared grid of ``benchmarks/learning.py`` on Optuna storages.
 
 Tiny budgets on the climbing matrix game (one-step episodes), SQLite files in tmp_path; the
 PostgreSQL variant runs when ``SB3_EMIX_TEST_POSTGRES_URL`` names a database it may fill.
@@ -318,3 +318,74 @@ def test_open_storage_retries_the_table_creation_race_of_workers_started_togethe
         process.stdin.flush()
     assert [p.wait(timeout=300) for p in processes] == [0] * 6
     assert open_storage(url).get_all_studies() == []
+
+
+# The shared grid of benchmarks/learning.py (--storage).
+
+GRID = [
+    "--tasks", "climbing", "penalty", "--methods", "QMIX", "VDN", "--seeds", "0",
+    "--timesteps", "200", "--eval-every", "100", "--eval-episodes", "2", "--heartbeat-interval", "2",
+]  # fmt: skip
+
+
+def grid_worker(url: str, out: Path, *args: str) -> subprocess.Popen:
+    argv = [sys.executable, str(REPO / "benchmarks" / "learning.py"), *GRID, "--storage", url, "--out", str(out), *args]
+    return subprocess.Popen(argv, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def load_learning():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("learning", REPO / "benchmarks" / "learning.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_two_grid_workers_run_every_cell_once_and_any_machine_writes_the_results(tmp_path):
+    url = f"sqlite:///{tmp_path / 'grid.db'}"
+    workers = [grid_worker(url, tmp_path / name) for name in ("a", "b")]
+    for worker in workers:
+        output, _ = worker.communicate(timeout=600)
+        assert worker.returncode == 0, output
+    study = optuna.load_study(study_name="learning", storage=url)
+    complete = study.get_trials(states=(TrialState.COMPLETE,))
+    cells = sorted(t.user_attrs["cell"] for t in complete)
+    assert cells == sorted(f"{task}/{m}/seed0" for task in ("climbing", "penalty") for m in ("QMIX", "VDN"))
+    # A machine that ran nothing writes the same CSVs and table from the storage.
+    reader = grid_worker(url, tmp_path / "c", "--plot-only")
+    output, _ = reader.communicate(timeout=600)
+    assert reader.returncode == 0, output
+    for task, method in [("climbing", "QMIX"), ("penalty", "VDN")]:
+        ran = next(d for d in ("a", "b") if (tmp_path / d / "runs" / task / f"{method}_seed0.csv").exists())
+        written = (tmp_path / "c" / "runs" / task / f"{method}_seed0.csv").read_text()
+        assert written == (tmp_path / ran / "runs" / task / f"{method}_seed0.csv").read_text()
+    assert (tmp_path / "c" / "learning.csv").read_text().count("\n") == 1 + 4 * 3  # 3 evaluations a run
+    assert (tmp_path / "c" / "learning_climbing.png").is_file()
+    assert "--storage sqlite:///" in (tmp_path / "c" / "results.md").read_text()
+
+
+def test_a_cell_queued_twice_runs_once(tmp_path, monkeypatch):
+    # Two workers that queue a missing cell at the same moment make two trials of it.
+    learning = load_learning()
+    url = f"sqlite:///{tmp_path / 'grid.db'}"
+    specs = [learning.RunSpec("climbing", "QMIX", 0, 200, 100, 2, str(tmp_path))]
+    study = learning.open_grid_study(url, "twice", specs, 2)
+    for _ in range(2):
+        study.enqueue_trial(
+            {"task": "climbing", "method": "QMIX", "seed": 0}, user_attrs={"cell": "climbing/QMIX/seed0"}
+        )
+    learning.grid_worker(url, "twice", specs, 2, "test")
+    trials = optuna.load_study(study_name="twice", storage=url).trials
+    assert [t.state for t in trials] == [TrialState.COMPLETE, TrialState.FAIL]
+    assert trials[1].user_attrs["duplicate_of"] == 0 and "rows" not in trials[1].user_attrs
+
+
+def test_a_grid_worker_with_another_grid_is_refused(tmp_path, capsys):
+    learning = load_learning()
+    url = f"sqlite:///{tmp_path / 'grid.db'}"
+    learning.open_grid_study(url, "g", [learning.RunSpec("climbing", "QMIX", 0, 200, 100, 2, str(tmp_path))], 2)
+    argv = [*GRID[:-2], "--storage", url, "--study-name", "g", "--out", str(tmp_path), "--plot-only"]
+    assert learning.main(argv) == 2
+    assert "holds another grid" in capsys.readouterr().err
