@@ -67,6 +67,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_emix import EMIX, make_team_vec_env
+from sb3_emix.policies import SURPRISE_UPDATES
 from sb3_emix.presets import METHODS, PRESETS, get_preset, make_env
 
 DEFAULT_TASKS = ("simple_spread", "lbf-8x8-2p-2f-coop", "rware-tiny-2ag")
@@ -86,13 +87,12 @@ CSV_FIELDS = (
 )
 # The surprise term's train/ diagnostics (docs/metrics.md), averaged between evaluations.
 DIAGNOSTICS = ("energy_ratio", "energy_lag", "energy_temporal", "surprise_to_reward")
-# The paper's methods, and EMIX under each reading of its surprise term (docs/algorithm.md).
+# The paper's methods, EMIX under each reading of its surprise term (docs/algorithm.md), and overlap_learning.
 BENCH_METHODS: dict[str, dict[str, Any]] = {
     **METHODS,
-    **{
-        f"EMIX-{reading}": {**METHODS["EMIX"], "surprise_update": reading}
-        for reading in ("joint", "detached", "frozen", "potential")
-    },
+    **{f"EMIX-{reading}": {**METHODS["EMIX"], "surprise_update": reading} for reading in SURPRISE_UPDATES},
+    # Issue 9's learning-parity check: the same methods with their gradient steps overlapped.
+    **{f"{name}-overlap": {**METHODS[name], "overlap_learning": True} for name in ("EMIX", "QMIX")},
 }
 # Evaluation episodes come from seeds of their own, apart from the training env's.
 EVAL_SEED_OFFSET = 10_000

@@ -21,6 +21,7 @@ import statistics
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from functools import wraps
 from pathlib import Path
@@ -113,6 +114,19 @@ def acting_only(task: str, steps: int, n_envs: int = 1, num_cpus: int = 0) -> fl
     return rate
 
 
+def fill_buffer(model: EMIX, chunk: int) -> None:
+    """
+    Collect (with learning off) until the replay buffer holds a batch.
+
+    :param model: a model whose ``learning_starts`` keeps it from training
+    :param chunk: joint steps per ``learn`` call
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "learn() will take no gradient step": collecting only is the point
+        while model.replay_buffer.size() < model.batch_size:
+            model.learn(chunk, reset_num_timesteps=False)  # learn(n, reset_num_timesteps=False): n more steps
+
+
 def training(task: str, steps: int, **kwargs: Any) -> float:
     """
     Joint steps per second of ``learn()`` once the buffer holds a batch (no evaluation).
@@ -123,8 +137,7 @@ def training(task: str, steps: int, **kwargs: Any) -> float:
     """
     model = model_for(task, **kwargs)
     model.learning_starts = 10**9
-    while model.replay_buffer.size() < model.batch_size:
-        model.learn(100, reset_num_timesteps=False)  # learn(n, reset_num_timesteps=False): n more steps
+    fill_buffer(model, 100)
     model.learning_starts = model.batch_size
     start = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
@@ -140,8 +153,7 @@ def learner_ms(task: str, settings: dict[str, Any], repeats: int) -> float:
     :param repeats: gradient steps to time
     """
     model = model_for(task, learning_starts=10**9, **settings)
-    while model.replay_buffer.size() < model.batch_size:
-        model.learn(200, reset_num_timesteps=False)
+    fill_buffer(model, 200)
     for _ in range(3):
         model.train(1, model.batch_size)
     times = []
