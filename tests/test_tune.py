@@ -205,11 +205,12 @@ def test_a_bad_search_space_file_exits_2_naming_the_bad_entry_and_what_is_allowe
     ],
 )
 def test_an_unreachable_storage_exits_2_with_one_line(tmp_path, capsys, url, reason):
-    assert main(["tune", *TINY, "--storage", url, "--output", str(tmp_path)]) == 2
+    assert main(["tune", *TINY, "--storage", url, "--output", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("sb3-emix: error: cannot open storage ") and err.count("\n") == 1, err
     assert reason in err and "Traceback" not in err
     assert "secret" not in err  # the password stays out of logs
+    assert not (tmp_path / "out").exists()  # no empty output folder left behind
 
 
 def test_the_best_preset_written_by_tune_trains_with_train_preset_file(tmp_path, capsys):

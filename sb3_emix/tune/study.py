@@ -278,7 +278,8 @@ def optimize(
     timesteps = timesteps or preset["timesteps"]
     study_name = study_name or f"{method}_{preset_name}"
     out_dir = Path(output or f"runs/tune_{study_name}")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if storage is None:
+        out_dir.mkdir(parents=True, exist_ok=True)  # the default storage's file goes there
     url = storage or f"sqlite:///{(out_dir / 'study.db').resolve()}"
     settings = {
         "env": preset["env"],
@@ -315,6 +316,8 @@ def optimize(
         load_if_exists=True,
     )
     _check_study_settings(study, settings)
+    # Only now, as sb3-emix train does: a storage that cannot be reached leaves no empty folder.
+    out_dir.mkdir(parents=True, exist_ok=True)
     # A trial of a worker that died before this one started is retried now, not after a trial.
     with quiet_experimental():
         optuna.storages.fail_stale_trials(study)
