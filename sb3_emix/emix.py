@@ -119,8 +119,8 @@ class EMIX(OffPolicyAlgorithm):
     :param max_grad_norm: clip of the global gradient norm
     :param overlap_learning: in ``learn()``, take each round of gradient steps in a background
         thread while the next episodes are collected (on a second core); acting then uses the
-        agent's weights one round behind (``docs/algorithm.md``, "Overlapped learning"). Runs
-        with the same seed still give the same result
+        agent's weights one round behind (``docs/algorithm.md``, "Overlapped learning"). Two runs
+        with the same seed still give identical parameters
     :param n_envs: env copies when ``env`` is a ParallelEnv (ignored for a VecEnv)
     :param num_cpus: worker processes for the env copies (0 or 1: in this process)
     :param black_death: allow agents to leave mid-episode (padded, masked out of the energy);
