@@ -139,9 +139,37 @@ def training(task: str, steps: int, **kwargs: Any) -> float:
     model.learning_starts = 10**9
     fill_buffer(model, 100)
     model.learning_starts = model.batch_size
-    start = time.perf_counter()
+    if model.overlap_learning:
+        # The learner process starts once per model (learner_start_s below), not once per round.
+        start_learner(model)
+    before, start = model.num_timesteps, time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
-    return steps / (time.perf_counter() - start)
+    # With several copies learn() may overshoot by up to n_envs - 1 steps: count what it took.
+    return (model.num_timesteps - before) / (time.perf_counter() - start)
+
+
+def start_learner(model: EMIX) -> float:
+    """
+    Start ``model``'s learner process (``overlap_learning``) with one round of one gradient step.
+
+    :param model: a model with ``overlap_learning=True`` and a batch in its replay buffer
+    :return: seconds until that round was back (the process's start included)
+    """
+    start = time.perf_counter()
+    model._train_in_background(1, model.batch_size)
+    model._finish_learning()
+    return time.perf_counter() - start
+
+
+def learner_start_s(task: str) -> float:
+    """
+    Seconds from starting a learner process to the end of its first gradient step.
+
+    :param task: preset name
+    """
+    model = model_for(task, overlap_learning=True, learning_starts=10**9)
+    fill_buffer(model, 100)
+    return start_learner(model)
 
 
 def learner_ms(task: str, settings: dict[str, Any], repeats: int) -> float:
@@ -404,11 +432,16 @@ def main() -> None:
         )
         row["train_default_over_env_only"] = row["train_default_sps"] / row["env_only_sps"]
         # Issue 9's targets: the paper's cadence, EMIX's defaults and the QMIX setting, with the
-        # gradient steps in a background thread (overlap_learning) and without.
+        # gradient steps in the learner process (overlap_learning) and without, and with four env
+        # copies (still one gradient step per collected episode).
         for method, settings in TARGET_METHODS.items():
             for overlap in (False, True):
                 key = f"train_{method}_{'overlap' if overlap else 'sequential'}_sps"
                 row[key] = median_of(args.repeats, training, task, train_steps, overlap_learning=overlap, **settings)
+            row[f"train_{method}_overlap_n_envs_4_sps"] = median_of(
+                args.repeats, training, task, train_steps, overlap_learning=True, n_envs=4, **settings
+            )
+        row["learner_start_s"] = median_of(args.repeats, learner_start_s, task)
         row["learner_ms"] = {
             method: learner_ms(task, settings, max(5, int(20 * scale)))
             for method, settings in METHODS.items()
@@ -473,15 +506,16 @@ def print_table(results: dict[str, Any]) -> None:
         )
     print(
         "\n| task | method | env only (steps/s) | train, sequential (steps/s) | train, overlap_learning (steps/s) "
-        "| overlap / sequential | overlap / env only |"
+        "| overlap / sequential | overlap / env only | overlap, n_envs=4 (steps/s) | learner start (s) |"
     )
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for name, row in results["tasks"].items():
         for method in TARGET_METHODS:
             sequential, overlap = row[f"train_{method}_sequential_sps"], row[f"train_{method}_overlap_sps"]
             print(
                 f"| {name} | {method} | {row['env_only_sps']:.0f} | {sequential:.0f} | {overlap:.0f} "
-                f"| {overlap / sequential:.2f} | {overlap / row['env_only_sps']:.2f} |"
+                f"| {overlap / sequential:.2f} | {overlap / row['env_only_sps']:.2f} "
+                f"| {row[f'train_{method}_overlap_n_envs_4_sps']:.0f} | {row['learner_start_s']:.1f} |"
             )
     breakdown_of = results["breakdown"]
     print(

@@ -6,9 +6,8 @@ import copy
 import io
 import math
 import pathlib
-import threading
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
@@ -24,6 +23,7 @@ from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.buffers import EpisodeAccumulator, EpisodeBatch, EpisodeReplayBuffer
+from sb3_emix.learner import LearnerProcess
 from sb3_emix.policies import EMIXPolicy, RNNAgent
 from sb3_emix.utils import atomic_save, deferred_interrupt
 from sb3_emix.vec_env import make_team_vec_env, team_env_settings
@@ -44,36 +44,6 @@ class RolloutState(NamedTuple):
     episodes: EpisodeAccumulator
     hidden: th.Tensor
     prev_actions: th.Tensor
-
-
-class _Learner:
-    """
-    Gradient steps running in a background thread (``overlap_learning``). Torch releases the GIL
-    inside its kernels, so they run beside the env on the other core. ``join`` hands back their
-    logs, or raises what they raised.
-
-    :param steps: the function taking the gradient steps, returning their logs
-    """
-
-    def __init__(self, steps: Callable[[], list[dict[str, float]]]) -> None:
-        self._steps = steps
-        self._logs: list[dict[str, float]] = []
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="sb3-emix-learner", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            self._logs = self._steps()
-        except BaseException as error:  # re-raised in the main thread by join()
-            self._error = error
-
-    def join(self) -> list[dict[str, float]]:
-        """Wait for the steps to finish; return their logs or raise their exception."""
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._logs
 
 
 TEAM_OBS_KEYS = {"obs", "action_mask", "alive"}
@@ -117,10 +87,12 @@ class EMIX(OffPolicyAlgorithm):
     :param gradient_steps: gradient steps per ``train_freq`` (with ``"episode"``, per ``n``
         collected episodes; several env copies finishing together get one each)
     :param max_grad_norm: clip of the global gradient norm
-    :param overlap_learning: in ``learn()``, take each round of gradient steps in a background
-        thread while the next episodes are collected (on a second core); acting then uses the
-        agent's weights one round behind (``docs/algorithm.md``, "Overlapped learning"). Two runs
-        with the same seed still give identical parameters
+    :param overlap_learning: in ``learn()``, take each round of gradient steps in a learner
+        process (on a second core, the weights in shared memory) while the next episodes are
+        collected; acting then uses the agent's weights one round behind (``docs/algorithm.md``,
+        "Overlapped learning"). Two runs with the same seed still give identical parameters.
+        CPU only; a script using it needs the ``if __name__ == "__main__":`` guard (the learner
+        process is spawned)
     :param n_envs: env copies when ``env`` is a ParallelEnv (ignored for a VecEnv)
     :param num_cpus: worker processes for the env copies (0 or 1: in this process)
     :param black_death: allow agents to leave mid-episode (padded, masked out of the energy);
@@ -258,8 +230,10 @@ class EMIX(OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         super()._setup_model()
         self._rollout: RolloutState | None = None
-        self._learner: _Learner | None = None
+        self._learner: LearnerProcess | None = None
         self._actor: RNNAgent | None = None  # the acting copy of the agent under overlap_learning
+        # Whether the optimizer's state is the learner process's (newer than policy.optimizer's).
+        self._optimizer_in_learner = False
 
     @property
     def n_target_mixers(self) -> int:
@@ -382,7 +356,7 @@ class EMIX(OffPolicyAlgorithm):
         :param gradient_steps: number of gradient steps
         :param batch_size: episodes per batch
         """
-        self._finish_learning()
+        self._finish_learning(take_optimizer=True)
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         batches = (self.replay_buffer.sample(batch_size) for _ in range(gradient_steps))
@@ -390,25 +364,48 @@ class EMIX(OffPolicyAlgorithm):
 
     def _train_in_background(self, gradient_steps: int, batch_size: int) -> None:
         """
-        :meth:`train` in a background thread (``overlap_learning``): the batches are drawn now,
+        :meth:`train` in the learner process (``overlap_learning``): the batches are drawn now,
         in order, and the acting copy of the agent takes the weights as they are now, so the run
-        does not depend on how the threads are scheduled.
+        does not depend on how the processes are scheduled.
 
         :param gradient_steps: number of gradient steps
         :param batch_size: episodes per batch
         """
         self._finish_learning()
-        self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         batches = [self.replay_buffer.sample(batch_size) for _ in range(gradient_steps)]
         self._acting_agent().load_state_dict(self.policy.agent.state_dict())
-        self._learner = _Learner(lambda: self._gradient_steps(batches))
+        if self._learner is None or not self._learner.alive:
+            self._learner = LearnerProcess(self)
+            self._optimizer_in_learner = False
+        optimizer = self.policy.optimizer
+        # The optimizer's state lives in one place at a time: handed over here, taken back by
+        # _finish_learning(take_optimizer=True) before the main process reads or changes it.
+        state = None if self._optimizer_in_learner else optimizer.state_dict()
+        self._learner.start(batches, [group["lr"] for group in optimizer.param_groups], self._n_updates, state)
+        self._optimizer_in_learner = True
 
-    def _finish_learning(self) -> None:
-        """Wait for the gradient steps running in the background, if any, and log them."""
-        learner, self._learner = self._learner, None
-        if learner is not None:
-            self._record_train_logs(learner.join())
+    def _finish_learning(self, take_optimizer: bool = False) -> None:
+        """
+        Wait for the gradient steps running in the learner process, if any, and log them.
+
+        :param take_optimizer: also bring the optimizer's state back from the learner process
+            (for saving, loading or training here)
+        """
+        if self._learner is None:
+            return
+        try:
+            logs, n_done, error = self._learner.join()
+        finally:
+            if not self._learner.alive:
+                self._learner, self._optimizer_in_learner = None, False
+        self._n_updates += n_done
+        if error is not None:
+            raise error
+        self._record_train_logs(logs)
+        if take_optimizer and self._optimizer_in_learner:
+            self.policy.optimizer.load_state_dict(self._learner.optimizer_state())
+            self._optimizer_in_learner = False
 
     def _acting_agent(self) -> RNNAgent:
         """The agent that acts in ``learn()``: the policy's, or its copy under ``overlap_learning``."""
@@ -511,8 +508,7 @@ class EMIX(OffPolicyAlgorithm):
         :param log_interval: dump logs every this many episodes
         :return: steps and episodes collected, and whether to go on
         """
-        if not self.overlap_learning:  # else the policy's modules may be mid-step in the learner thread
-            self.policy.set_training_mode(False)
+        self.policy.set_training_mode(False)
         try:
             return self._collect(env, callback, train_freq, replay_buffer, log_interval)
         except BaseException:
@@ -644,6 +640,12 @@ class EMIX(OffPolicyAlgorithm):
         :param progress_bar: show a progress bar (needs ``tqdm`` and ``rich``)
         :return: this model
         """
+        if self.overlap_learning and self.device.type != "cpu":
+            raise ValueError(
+                f"overlap_learning=True runs the gradient steps in a second process that shares the weights "
+                f"in CPU memory, so it needs device='cpu' (this model is on {self.device}). Set "
+                "model.overlap_learning = False to train on this device."
+            )
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
@@ -673,7 +675,7 @@ class EMIX(OffPolicyAlgorithm):
                         train(steps, self.batch_size)
         finally:
             # learn() returns (or raises) with every gradient step it started finished.
-            self._finish_learning()
+            self._finish_learning(take_optimizer=True)
         callback.on_training_end()
         if not warned and self._n_updates == updates_before and self.num_timesteps >= total_timesteps:
             first = max(self.batch_size, self.learning_starts)
@@ -729,7 +731,8 @@ class EMIX(OffPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # The rollout state belongs to the env's current episodes, which a load does not restore;
-        # the learner thread and the acting copy of the agent exist only within learn().
+        # the learner process and the acting copy of the agent belong to this instance (save()
+        # takes the optimizer's state back from the learner first).
         return [
             *super()._excluded_save_params(),
             "_rollout",
@@ -738,6 +741,7 @@ class EMIX(OffPolicyAlgorithm):
             "_last_original_obs",
             "_learner",
             "_actor",
+            "_optimizer_in_learner",
         ]
 
     def get_parameters(self) -> dict[str, dict]:
@@ -746,7 +750,7 @@ class EMIX(OffPolicyAlgorithm):
 
         :return: a dict of state dicts, by object name
         """
-        self._finish_learning()
+        self._finish_learning(take_optimizer=True)
         return super().get_parameters()
 
     def set_parameters(
@@ -762,7 +766,7 @@ class EMIX(OffPolicyAlgorithm):
         :param exact_match: every parameter must be given
         :param device: where to put them
         """
-        self._finish_learning()
+        self._finish_learning(take_optimizer=True)
         super().set_parameters(load_path_or_dict, exact_match, device)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -782,7 +786,7 @@ class EMIX(OffPolicyAlgorithm):
         :param exclude: attributes not to save, in addition to the defaults
         :param include: attributes to save even if excluded by default
         """
-        self._finish_learning()
+        self._finish_learning(take_optimizer=True)
         if isinstance(path, io.BufferedIOBase):
             super().save(path, exclude, include)
         else:

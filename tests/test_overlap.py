@@ -1,4 +1,4 @@
-"""``overlap_learning``: gradient steps in a background thread, acting one round behind."""
+"""``overlap_learning``: gradient steps in a learner process, acting one round behind."""
 
 from __future__ import annotations
 
@@ -28,6 +28,11 @@ class LaggedSequential(EMIX):
         self._acting_agent().load_state_dict(self.policy.agent.state_dict())
         super().train(gradient_steps, batch_size)
 
+    def learn(self, *args, **kwargs):
+        # Each learn() starts acting with the weights as they are (set_parameters, load, an earlier learn).
+        self._acting_agent().load_state_dict(self.policy.agent.state_dict())
+        return super().learn(*args, **kwargs)
+
 
 # Short exploration, so that the greedy actions (what the lag changes) are most of the run's.
 FAST = dict(target_update_interval=3, exploration_steps=60, exploration_final_eps=0.1)
@@ -45,12 +50,27 @@ def assert_same_params(a: EMIX, b: EMIX) -> None:
         np.testing.assert_array_equal(pa[key], pb[key], err_msg=key)
 
 
+def assert_same_optimizer_state(a: EMIX, b: EMIX) -> None:
+    sa, sb = a.policy.optimizer.state_dict()["state"], b.policy.optimizer.state_dict()["state"]
+    assert sa.keys() == sb.keys() and len(sa) > 0
+    for index in sa:
+        for key in sa[index]:
+            np.testing.assert_array_equal(sa[index][key].numpy(), sb[index][key].numpy(), err_msg=f"{index}.{key}")
+
+
+def idle(model: EMIX) -> bool:
+    """No round of gradient steps in progress."""
+    return model._learner is None or not model._learner.busy
+
+
 @pytest.mark.parametrize("kwargs", [{}, {"beta": 0.0, "n_target_mixers": 1}, {"n_envs": 2}])
 def test_overlapped_learning_equals_sequential_learning_that_acts_one_round_behind(kwargs):
     overlapped = toy_model(overlap_learning=True, **FAST, **kwargs).learn(300)
     reference = lagged_model(**kwargs).learn(300)
     assert overlapped._n_updates == reference._n_updates > 20
     assert_same_params(overlapped, reference)
+    # The optimizer's state came back from the learner process at the end of learn().
+    assert_same_optimizer_state(overlapped, reference)
     # The lag is real: acting with the newest weights learns something else.
     plain = toy_model(**FAST, **kwargs).learn(300)
     assert any(not np.array_equal(v, params(plain)[k]) for k, v in params(overlapped).items())
@@ -63,7 +83,7 @@ def test_overlapped_runs_with_one_seed_give_identical_parameters():
 
 def test_learn_returns_with_its_last_gradient_steps_finished_and_logged():
     model = toy_model(overlap_learning=True).learn(120)
-    assert model._learner is None
+    assert idle(model) and model._learner.alive  # the process stays for the next learn()
     assert model.logger.name_to_value["train/n_updates"] == model._n_updates > 0
 
 
@@ -74,7 +94,7 @@ def test_a_failing_gradient_step_in_the_thread_raises_in_learn_and_leaves_the_mo
     before, updates = params(model), model._n_updates
     with pytest.raises(FloatingPointError, match="the TD term"):
         model.learn(60, reset_num_timesteps=False)
-    assert model._learner is None and model._n_updates == updates
+    assert idle(model) and model._n_updates == updates
     after = params(model)
     for key in before:
         np.testing.assert_array_equal(before[key], after[key])
@@ -86,12 +106,48 @@ def test_save_and_predict_wait_for_the_steps_in_progress_and_the_setting_round_t
     model._train_in_background(3, 4)
     path = tmp_path / "model.zip"
     model.save(path)
-    assert model._learner is None
+    assert idle(model)
     loaded = EMIX.load(path, env=ToyEnv())
     assert loaded.overlap_learning is True and loaded._n_updates == model._n_updates
     assert_same_params(model, loaded)
     model._train_in_background(1, 4)
     obs = model.env.reset()
     model.predict(obs, deterministic=True)
-    assert model._learner is None
+    assert idle(model)
     loaded.learn(60, reset_num_timesteps=False)
+
+
+def test_parameters_set_between_learn_calls_reach_the_learner_process():
+    donor = toy_model(seed=1).learn(150).get_parameters()  # weights and optimizer state
+    # One model's calls at a time: both draw on the global RNGs, which construction seeds.
+    models = []
+    for make in (lambda: toy_model(overlap_learning=True, **FAST), lagged_model):
+        model = make().learn(150)
+        model.set_parameters(donor)
+        models.append(model.learn(150, reset_num_timesteps=False))
+    overlapped, reference = models
+    assert overlapped._n_updates == reference._n_updates
+    assert_same_params(overlapped, reference)
+    assert_same_optimizer_state(overlapped, reference)
+
+
+def test_a_killed_learner_process_is_reported_and_a_new_one_takes_over():
+    model = toy_model(overlap_learning=True).learn(60)
+    first = model._learner
+    first._process.kill()
+    first._process.join()
+    model._train_in_background(1, 4)  # a dead process is replaced before a round starts
+    assert model._learner is not first and model._learner.alive
+    model._learner._process.kill()
+    with pytest.raises(RuntimeError, match="learner process of overlap_learning ended unexpectedly"):
+        model.learn(60, reset_num_timesteps=False)
+    assert model._learner is None
+    model.learn(60, reset_num_timesteps=False)
+    assert idle(model)
+
+
+def test_overlapped_learning_refuses_a_device_other_than_the_cpu():
+    model = toy_model(overlap_learning=True)
+    model.device = th.device("cuda")  # set by hand: learn() must refuse before touching it
+    with pytest.raises(ValueError, match="needs device='cpu'"):
+        model.learn(60)
