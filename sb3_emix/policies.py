@@ -215,17 +215,15 @@ class QMixer(Mixer):
         lead = state.shape[:-1]
         s = state.reshape(1, -1, state.shape[-1])  # [1, M, S]
         m = s.shape[1]
-        w1 = self._mlp(self.hyper_w1, s).abs().reshape(self.n_heads * m, self.n_agents, self.embed_dim)
-        w2 = self._mlp(self.hyper_w2, s).abs().reshape(self.n_heads * m, self.embed_dim, 1)
-        b1 = self.hyper_b1(s).reshape(self.n_heads * m, 1, self.embed_dim)
+        w1 = self._mlp(self.hyper_w1, s).abs().reshape(self.n_heads, m, self.n_agents, self.embed_dim)
+        w2 = self._mlp(self.hyper_w2, s).abs()  # [n_heads, M, embed]
+        b1 = self.hyper_b1(s)  # [n_heads, M, embed]
         v = self._mlp(self.value, s).reshape(self.n_heads, m)
-        q = (
-            q.reshape(-1, m, 1, self.n_agents)
-            .expand(self.n_heads, m, 1, self.n_agents)
-            .reshape(self.n_heads * m, 1, self.n_agents)
-        )
-        hidden = F.elu(th.bmm(q, w1) + b1)
-        q_tot = th.bmm(hidden, w2).reshape(self.n_heads, m) + v
+        q = q.reshape(-1, m, self.n_agents, 1)  # [n_heads or 1, M, N, 1]
+        # Elementwise products and sums over the agents, not bmm: for M tiny [1, N] x [N, embed]
+        # products they take half bmm's time on the CPU, forward and backward (docs/benchmarks.md).
+        hidden = F.elu((q * w1).sum(-2) + b1)
+        q_tot = (hidden * w2).sum(-1) + v
         return q_tot.reshape(self.n_heads, *lead)
 
 
@@ -272,15 +270,19 @@ def scalar_relu_tables(layer: nn.Linear, weight: th.Tensor) -> tuple[th.Tensor, 
     sign = th.sign(w)
     threshold = th.where(w == 0, th.full_like(w, math.inf), -b / w.where(w != 0, th.ones_like(w)))
     order = th.argsort(threshold.detach())
-    # Unit-major ([H, O], contiguous) so that sorting the units and the cumulative sums run along rows.
-    weight_t = weight.t().contiguous()
-    slope, intercept = weight_t * w[:, None], weight_t * b[:, None]  # unit j: slope_j x + intercept_j
+    slope, intercept = weight * w, weight * b  # [O, H]: unit j contributes slope_j x + intercept_j
     # Units with w < 0 are active below their threshold, those with w = 0 always (if b > 0).
-    always = ((sign < 0) | ((sign == 0) & (b > 0))).to(weight.dtype)[:, None]
-    steps = sign[order, None]
-    zero = weight.new_zeros(1, weight.shape[0])
-    table_a = (slope * always).sum(0) + th.cat([zero, th.cumsum(slope[order] * steps, 0)])  # [H+1, O]
-    table_b = (intercept * always).sum(0) + th.cat([zero, th.cumsum(intercept[order] * steps, 0)])
+    always = ((sign < 0) | ((sign == 0) & (b > 0))).to(weight.dtype)
+    steps = sign[order]
+    zero = weight.new_zeros(weight.shape[0], 1)
+
+    def table(unit: th.Tensor) -> th.Tensor:
+        # Summed along the last dimension, as the weight is stored (a cumsum along it is about
+        # four times faster than along rows), then transposed once for scalar_relu_apply's row lookups.
+        prefix = th.cumsum(unit.index_select(1, order) * steps, 1)
+        return ((unit * always).sum(1, keepdim=True) + th.cat([zero, prefix], 1)).t().contiguous()
+
+    table_a, table_b = table(slope), table(intercept)  # [H+1, O]
     return threshold.detach()[order].contiguous(), table_a, table_b
 
 
