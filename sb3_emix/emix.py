@@ -323,9 +323,8 @@ class EMIX(OffPolicyAlgorithm):
             else:
                 # q enters detached: the agent and mixer learn through Q_tot alone, the paper's
                 # gradient (appendix, "EMIXgrad"). lse' of the online network is only the diagnostics'
-                # (the lag/temporal split); it takes no part in the backward pass.
+                # (the lag/temporal split); energy_pair returns it without gradient.
                 lse, lse_next_online = policy.surprise_mixer.energy_pair(batch.state, sigma, alive, q.detach(), q_next)
-                lse_next_online = lse_next_online.detach()
                 with th.no_grad():
                     lse_next = policy.surprise_mixer_target(batch.state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:])
                 pred = pred + beta * lse
