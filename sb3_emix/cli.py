@@ -25,6 +25,7 @@ import torch as th
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import DEFAULT_LOG_INTERVAL, EMIX
@@ -239,7 +240,11 @@ def train(args: argparse.Namespace) -> int:
         settings_source = f"preset {preset_name}" if preset else "EMIX defaults (no --preset)"
     print(f"Settings: {settings_source}" + (f"; overrides {overrides}" if overrides else ""))
     team_kwargs = dict(preset["team_kwargs"]) if preset else {}
-    run_kwargs = {"seed": args.seed, "device": args.device}
+    if args.overlap_learning and get_device(args.device).type != "cpu":
+        raise CLIError(
+            f"--overlap-learning needs --device cpu (got {args.device!r}): its learner process shares CPU memory"
+        )
+    run_kwargs = {"seed": args.seed, "device": args.device, "overlap_learning": args.overlap_learning}
     model_settings = _model_settings({**model_kwargs, **run_kwargs, "verbose": 1})
     method = method_name(model_settings)
     out_dir = Path(args.output or f"runs/emix_{_run_name(args)}_seed{args.seed}")
@@ -248,7 +253,7 @@ def train(args: argparse.Namespace) -> int:
         train_env = make_team_vec_env(_build_env(spec, env_kwargs), args.n_envs, args.num_cpus, **team_kwargs)
         # A separate env for evaluations, so they neither disturb nor depend on the training episodes.
         eval_env = make_team_vec_env(_build_env(spec, env_kwargs), **team_kwargs)
-        model = EMIX("MlpPolicy", train_env, seed=args.seed, device=args.device, verbose=1, **model_kwargs)
+        model = EMIX("MlpPolicy", train_env, verbose=1, **run_kwargs, **model_kwargs)
     except (TypeError, ValueError) as error:
         raise CLIError(f"cannot train on {spec!r}: {error}") from error
     # Created only now: a run that fails on its env or settings leaves no empty folder behind.
@@ -496,6 +501,12 @@ def build_parser() -> argparse.ArgumentParser:
     train_parser.add_argument("--mixer", choices=list(MIXERS), help="mixing network")
     train_parser.add_argument("--n-envs", type=_positive_int, default=1, help="env copies stepped together (default 1)")
     train_parser.add_argument("--num-cpus", type=int, default=0, help="worker processes for the copies (default 0)")
+    train_parser.add_argument(
+        "--overlap-learning",
+        action="store_true",
+        help="take the gradient steps in a second process while the env runs, acting one round behind "
+        "(CPU only; docs/algorithm.md, 'Overlapped learning')",
+    )
     train_parser.add_argument("--output", help="run folder (default runs/emix_<preset>_seed<seed>)")
     train_parser.add_argument(
         "--eval-episodes", type=_positive_int, default=20, help="greedy episodes per evaluation (default 20)"

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from pettingzoo.utils.env import ParallelEnv
 
 from sb3_emix import EMIX, cli
@@ -258,3 +259,20 @@ def test_example_runs(script, timesteps):
         timeout=120,
     )
     assert result.returncode == 0, result.stderr[-2000:]
+
+
+def test_train_with_overlap_learning_takes_its_steps_in_the_learner_process(tmp_path):
+    argv = ["train", "--preset", "climbing", "--timesteps", "60", "--eval-episodes", "1", "--learning-starts", "8"]
+    assert main([*argv, "--batch-size", "8", "--overlap-learning", "--output", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["settings"]["model_settings"]["overlap_learning"] is True and summary["n_updates"] > 0
+    assert EMIX.load(tmp_path / "model.zip").overlap_learning is True
+
+
+def test_overlap_learning_off_the_cpu_is_refused_before_anything_runs(tmp_path, capsys, monkeypatch):
+    # Where CUDA is missing SB3 maps "cuda" to the CPU: pretend it is there (nothing touches it).
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    argv = ["train", "--preset", "climbing", "--overlap-learning", "--device", "cuda"]
+    assert main([*argv, "--output", str(tmp_path / "run")]) == 2
+    assert "--overlap-learning needs --device cpu" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
