@@ -2,6 +2,7 @@
 
     python benchmarks/before_after.py c7059bc HEAD            # speed on each commit
     python benchmarks/before_after.py c7059bc HEAD --memory   # also RWARE peak RSS (slow)
+    python benchmarks/before_after.py c7059bc HEAD --rounds 5 # medians of 5 turns each
 
 Each commit is checked out into a temporary git worktree and measured in a fresh process that
 imports ``sb3_emix`` from there (simple_spread N=3; learner = median of 25 gradient steps on 32
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -89,18 +91,34 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("commits", nargs="+", help="commits to measure, in order")
     parser.add_argument("--memory", action="store_true", help="also measure RWARE peak RSS (about a minute each)")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="measure the commits this many times, in turn, and report each figure's median over the rounds "
+        "(the spread between fresh processes is 10-20%% on this machine)",
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        for commit in args.commits:
-            tree = Path(tmp) / commit
-            subprocess.run(["git", "worktree", "add", "--detach", "-q", str(tree), commit], check=True)
-            try:
-                figures = measure(tree, "speed")
-                if args.memory:
-                    figures.update(measure(tree, "memory"))
-                print(json.dumps({"commit": commit, **figures}), flush=True)
-            finally:
-                subprocess.run(["git", "worktree", "remove", "--force", str(tree)], check=True)
+        trees = {commit: Path(tmp) / commit for commit in args.commits}
+        try:
+            for commit, tree in trees.items():
+                subprocess.run(["git", "worktree", "add", "--detach", "-q", str(tree), commit], check=True)
+            rounds: dict[str, list[dict[str, float]]] = {commit: [] for commit in trees}
+            for _ in range(args.rounds):
+                # In turn, so that a slow spell of the machine falls on every commit alike.
+                for commit, tree in trees.items():
+                    figures = measure(tree, "speed")
+                    if args.memory:
+                        figures.update(measure(tree, "memory"))
+                    rounds[commit].append(figures)
+            for commit, runs in rounds.items():
+                medians = {key: statistics.median(run[key] for run in runs) for key in runs[0]}
+                print(json.dumps({"commit": commit, "rounds": len(runs), **medians}), flush=True)
+        finally:
+            for tree in trees.values():
+                if tree.exists():
+                    subprocess.run(["git", "worktree", "remove", "--force", str(tree)], check=True)
 
 
 if __name__ == "__main__":
