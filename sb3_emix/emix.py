@@ -23,7 +23,7 @@ from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.buffers import EpisodeAccumulator, EpisodeBatch, EpisodeReplayBuffer
-from sb3_emix.learner import LearnerProcess
+from sb3_emix.learner import LearnerError, LearnerProcess
 from sb3_emix.policies import EMIXPolicy, RNNAgent
 from sb3_emix.utils import atomic_save, deferred_interrupt
 from sb3_emix.vec_env import make_team_vec_env, team_env_settings
@@ -374,14 +374,18 @@ class EMIX(OffPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         batches = [self.replay_buffer.sample(batch_size) for _ in range(gradient_steps)]
         self._acting_agent().load_state_dict(self.policy.agent.state_dict())
-        if self._learner is None or not self._learner.alive:
+        if self._learner is not None and not self._learner.alive:
+            # Died between rounds: only an error if it held the newest optimizer state.
+            error, lost = self._learner.died(), self._optimizer_in_learner
+            self._learner, self._optimizer_in_learner = None, False
+            if lost:
+                raise error
+        if self._learner is None:
             self._learner = LearnerProcess(self)
-            self._optimizer_in_learner = False
-        optimizer = self.policy.optimizer
         # The optimizer's state lives in one place at a time: handed over here, taken back by
         # _finish_learning(take_optimizer=True) before the main process reads or changes it.
-        state = None if self._optimizer_in_learner else optimizer.state_dict()
-        self._learner.start(batches, [group["lr"] for group in optimizer.param_groups], self._n_updates, state)
+        state = None if self._optimizer_in_learner else self.policy.optimizer.state_dict()
+        self._learner.start(self, batches, state)
         self._optimizer_in_learner = True
 
     def _finish_learning(self, take_optimizer: bool = False) -> None:
@@ -391,19 +395,23 @@ class EMIX(OffPolicyAlgorithm):
         :param take_optimizer: also bring the optimizer's state back from the learner process
             (for saving, loading or training here)
         """
-        if self._learner is None:
+        learner = self._learner
+        if learner is None:
             return
         try:
-            logs, n_done, error = self._learner.join()
-        finally:
-            if not self._learner.alive:
-                self._learner, self._optimizer_in_learner = None, False
+            logs, n_done, error = learner.join()
+            take = take_optimizer and self._optimizer_in_learner and error is None
+            state = learner.optimizer_state() if take else None
+        except LearnerError:
+            # It died: its optimizer state went with it, and the next round starts a new one.
+            self._learner, self._optimizer_in_learner = None, False
+            raise
         self._n_updates += n_done
         if error is not None:
             raise error
         self._record_train_logs(logs)
-        if take_optimizer and self._optimizer_in_learner:
-            self.policy.optimizer.load_state_dict(self._learner.optimizer_state())
+        if state is not None:
+            self.policy.optimizer.load_state_dict(state)
             self._optimizer_in_learner = False
 
     def _acting_agent(self) -> RNNAgent:

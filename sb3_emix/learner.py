@@ -3,12 +3,12 @@
 A thread was not enough (docs/benchmarks.md, issue 9): the learner's thousand small torch ops
 per step need the GIL between kernels, and so does the pure-Python env, so they took turns. A
 process has its own interpreter. The policy's parameters and buffers live in shared memory, so
-both processes see one copy of the weights and nothing is sent back after a round; the learner
-receives each round's batches (drawn in the main process, in order) and returns its logs.
+both processes see one copy of the weights: the learner receives each round's batches (drawn in
+the main process, in order) and sends back only its logs.
 
-The optimizer's state is the learner's while it trains. It is handed to the learner at the
-first round of each ``learn()`` (and after ``set_parameters``), and fetched back before the main
-process reads it (``save``, ``get_parameters``, the end of ``learn()``).
+The optimizer's state is in one place at a time. It goes to the learner with the first round
+after the main process last had it, and comes back before the main process reads or changes it
+(``save``, ``get_parameters``, ``set_parameters``, ``train``, the end of ``learn()``).
 """
 
 from __future__ import annotations
@@ -67,26 +67,24 @@ def to_torch(value: Any) -> Any:
 
 
 class LearnerError(RuntimeError):
-    """The learner process failed in a way that could not be sent back as its own exception."""
+    """The learner process died, or raised an exception that could not be sent back as it was."""
 
 
-def _serve(connection: Any, algorithm_class: type, policy: EMIXPolicy, settings: dict[str, Any]) -> None:
+def _serve(connection: Any, algorithm_class: type, policy: EMIXPolicy, threads: int) -> None:
     """
     The learner process: take rounds of gradient steps on ``policy`` (in shared memory) on request.
 
     :param connection: its end of the pipe to the main process
     :param algorithm_class: the algorithm's class, whose ``_gradient_steps`` and ``_loss`` run here
     :param policy: the policy, its parameters in shared memory
-    :param settings: the values of :data:`LEARNER_ATTRIBUTES`, and ``threads``
+    :param threads: torch threads to use (the main process's)
     """
     # Ctrl-C is the main process's to handle: it waits for the round in progress to finish.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    th.set_num_threads(settings["threads"])
+    th.set_num_threads(threads)
     # The algorithm's own methods, on an instance holding only what they read.
     learner = object.__new__(algorithm_class)
     learner.policy = policy
-    for name in LEARNER_ATTRIBUTES:
-        setattr(learner, name, settings[name])
     policy.set_training_mode(True)
     while True:
         try:
@@ -98,8 +96,8 @@ def _serve(connection: Any, algorithm_class: type, policy: EMIXPolicy, settings:
         if request == "optimizer":
             connection.send(to_numpy(policy.optimizer.state_dict()))
             continue
-        batches, learning_rates, n_updates, optimizer_state = args
-        learner._n_updates = n_updates
+        batches, learning_rates, attributes, n_updates, optimizer_state = args
+        learner.__dict__.update(attributes, _n_updates=n_updates)
         try:
             if optimizer_state is not None:
                 policy.optimizer.load_state_dict(to_torch(optimizer_state))
@@ -145,11 +143,9 @@ class LearnerProcess:
         policy.share_memory()
         context = mp.get_context("spawn")
         self._connection, child = context.Pipe()
-        settings = {name: getattr(algorithm, name) for name in LEARNER_ATTRIBUTES}
-        settings["threads"] = th.get_num_threads()
         self._process = context.Process(
             target=_serve,
-            args=(child, type(algorithm), policy, settings),
+            args=(child, type(algorithm), policy, th.get_num_threads()),
             name="sb3-emix-learner",
             daemon=True,
         )
@@ -159,36 +155,47 @@ class LearnerProcess:
         # Ends the process when the algorithm is garbage collected (and at exit: it is a daemon).
         self._finalizer = weakref.finalize(self, _stop, self._process, self._connection)
 
+    def died(self) -> LearnerError:
+        """
+        End what is left of a learner process that has died, and describe what was lost.
+
+        :return: the error to raise
+        """
+        self._process.join(timeout=5)
+        code = self._process.exitcode
+        self.close()
+        return LearnerError(
+            f"The learner process of overlap_learning ended unexpectedly (exit code {code}; a negative code is "
+            "the signal that killed it, e.g. -9 when the system ran out of memory). A round in progress may have "
+            "updated part of the weights, and the optimizer's state is the one it had when the process last "
+            "received it. Load the last checkpoint to continue, or use overlap_learning=False."
+        )
+
     def _receive(self) -> Any:
         try:
             return self._connection.recv()
         except (EOFError, OSError):
-            code = self._process.exitcode
-            self.close()
-            raise LearnerError(
-                f"The learner process of overlap_learning ended unexpectedly (exit code {code}; a negative "
-                "code is the signal that killed it, e.g. -9 when the system ran out of memory). The round in "
-                "progress may have updated part of the weights, and the optimizer's state is the one it had "
-                "when this learn() call began. Load the last checkpoint to continue, or use overlap_learning=False."
-            ) from None
+            raise self.died() from None
 
     def start(
         self,
+        algorithm: Any,
         batches: list[EpisodeBatch],
-        learning_rates: list[float],
-        n_updates: int,
         optimizer_state: dict[str, Any] | None = None,
     ) -> None:
         """
-        Start a round of one gradient step per batch.
+        Start a round of one gradient step per batch, with the algorithm's settings as they are now
+        (:data:`LEARNER_ATTRIBUTES`, the learning rates, the update count for error messages).
 
+        :param algorithm: the algorithm the process was started for
         :param batches: the round's batches, in order
-        :param learning_rates: the learning rate of each of the optimizer's parameter groups
-        :param n_updates: gradient steps taken before this round (for the error messages)
         :param optimizer_state: the optimizer state dict to load first, or ``None`` to keep the learner's
         """
+        attributes = {name: getattr(algorithm, name) for name in LEARNER_ATTRIBUTES}
+        learning_rates = [group["lr"] for group in algorithm.policy.optimizer.param_groups]
         state = None if optimizer_state is None else to_numpy(optimizer_state)
-        self._connection.send(("steps", to_numpy(batches), learning_rates, n_updates, state))
+        request = ("steps", to_numpy(batches), learning_rates, attributes, algorithm._n_updates, state)
+        self._connection.send(request)
         self._running = True
 
     def join(self) -> tuple[list[dict[str, float]], int, BaseException | None]:
@@ -209,7 +216,10 @@ class LearnerProcess:
 
     def optimizer_state(self) -> dict[str, Any]:
         """The learner's optimizer state dict (call after :meth:`join`)."""
-        self._connection.send(("optimizer",))
+        try:
+            self._connection.send(("optimizer",))
+        except OSError:
+            raise self.died() from None
         return to_torch(self._receive())
 
     @property

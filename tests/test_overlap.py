@@ -15,7 +15,7 @@ from sb3_emix import EMIX
 
 class LaggedSequential(EMIX):
     """
-    The reference: everything in one thread, acting with a copy of the agent taken just before
+    The reference: everything in one process, acting with a copy of the agent taken just before
     each round of gradient steps, which is what ``overlap_learning`` promises.
     """
 
@@ -87,7 +87,7 @@ def test_learn_returns_with_its_last_gradient_steps_finished_and_logged():
     assert model.logger.name_to_value["train/n_updates"] == model._n_updates > 0
 
 
-def test_a_failing_gradient_step_in_the_thread_raises_in_learn_and_leaves_the_model_unchanged():
+def test_a_failing_gradient_step_in_the_learner_process_raises_in_learn_and_leaves_the_model_unchanged():
     model = toy_model(overlap_learning=True).learn(60)
     with th.no_grad():
         next(model.policy.mixer.value.parameters()).fill_(float("nan"))
@@ -117,13 +117,14 @@ def test_save_and_predict_wait_for_the_steps_in_progress_and_the_setting_round_t
     loaded.learn(60, reset_num_timesteps=False)
 
 
-def test_parameters_set_between_learn_calls_reach_the_learner_process():
+def test_parameters_and_settings_changed_between_learn_calls_reach_the_learner_process():
     donor = toy_model(seed=1).learn(150).get_parameters()  # weights and optimizer state
     # One model's calls at a time: both draw on the global RNGs, which construction seeds.
     models = []
     for make in (lambda: toy_model(overlap_learning=True, **FAST), lagged_model):
         model = make().learn(150)
         model.set_parameters(donor)
+        model.gamma, model.beta = 0.9, 0.05
         models.append(model.learn(150, reset_num_timesteps=False))
     overlapped, reference = models
     assert overlapped._n_updates == reference._n_updates
@@ -144,6 +145,24 @@ def test_a_killed_learner_process_is_reported_and_a_new_one_takes_over():
     assert model._learner is None
     model.learn(60, reset_num_timesteps=False)
     assert idle(model)
+    # Dead between rounds while it held the newest optimizer state: that loss is reported too.
+    model._train_in_background(1, 4)
+    model._finish_learning()
+    model._learner._process.kill()
+    model._learner._process.join()
+    with pytest.raises(RuntimeError, match="ended unexpectedly"):
+        model._train_in_background(1, 4)
+
+
+def test_saving_after_the_learner_process_died_with_the_optimizer_state_refuses_and_writes_nothing(tmp_path):
+    model = toy_model(overlap_learning=True).learn(60)
+    model._train_in_background(1, 4)
+    model._finish_learning()  # the newest optimizer state is still the learner's
+    model._learner._process.kill()
+    model._learner._process.join()
+    with pytest.raises(RuntimeError, match="ended unexpectedly"):
+        model.save(tmp_path / "model.zip")
+    assert not list(tmp_path.iterdir())
 
 
 def test_overlapped_learning_refuses_a_device_other_than_the_cpu():
