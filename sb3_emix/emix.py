@@ -371,15 +371,15 @@ class EMIX(OffPolicyAlgorithm):
         :param batch_size: episodes per batch
         """
         self._finish_learning()
-        self._update_learning_rate(self.policy.optimizer)
-        batches = [self.replay_buffer.sample(batch_size) for _ in range(gradient_steps)]
-        self._acting_agent().load_state_dict(self.policy.agent.state_dict())
         if self._learner is not None and not self._learner.alive:
             # Died between rounds: only an error if it held the newest optimizer state.
             error, lost = self._learner.died(), self._optimizer_in_learner
             self._learner, self._optimizer_in_learner = None, False
             if lost:
                 raise error
+        self._update_learning_rate(self.policy.optimizer)
+        batches = [self.replay_buffer.sample(batch_size) for _ in range(gradient_steps)]
+        self._acting_agent().load_state_dict(self.policy.agent.state_dict())
         if self._learner is None:
             self._learner = LearnerProcess(self)
         # The optimizer's state lives in one place at a time: handed over here, taken back by

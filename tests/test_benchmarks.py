@@ -30,6 +30,7 @@ def throughput(monkeypatch):
     for name in ["env_only", "acting_only", "training"]:
         monkeypatch.setattr(module, name, lambda *args, **kwargs: 1000.0)
     monkeypatch.setattr(module, "learner_ms", lambda *args, **kwargs: 1.0)
+    monkeypatch.setattr(module, "learner_start_s", lambda *args, **kwargs: 1.0)
     ms = {**dict.fromkeys(module.PARTS, 1.0), "other": 1.0}
     breakdown = {"settings": {}, "episodes": 1, "gradient_steps": 1, "steps_per_s": 1.0, "wall_ms": 9.0, "ms": ms}
     monkeypatch.setattr(module, "breakdown", lambda *args, **kwargs: breakdown)
