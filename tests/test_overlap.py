@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import copy
+import os
+import signal
 
 import numpy as np
 import pytest
 import torch as th
 from conftest import params, toy_model
+from stable_baselines3.common.callbacks import BaseCallback
 from toy_env import ToyEnv
 
 from sb3_emix import EMIX
@@ -170,3 +173,32 @@ def test_overlapped_learning_refuses_a_device_other_than_the_cpu():
     model.device = th.device("cuda")  # set by hand: learn() must refuse before touching it
     with pytest.raises(ValueError, match="needs device='cpu'"):
         model.learn(60)
+
+
+class InterruptBoth(BaseCallback):
+    """Sends SIGINT to this process and the learner process once, as Ctrl-C in a terminal does."""
+
+    def __init__(self, learner_pid: int, at_step: int) -> None:
+        super().__init__()
+        self.learner_pid, self.at_step, self.sent = learner_pid, at_step, False
+
+    def _on_step(self) -> bool:
+        if not self.sent and self.num_timesteps >= self.at_step:
+            self.sent = True
+            os.kill(self.learner_pid, signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+        return True
+
+
+def test_ctrl_c_stops_learn_and_the_learner_process_survives_it_for_the_next_learn():
+    model = toy_model(overlap_learning=True).learn(60)
+    learner = model._learner
+    os.kill(learner._process.pid, signal.SIGINT)  # while it waits for a round
+    learner._process.join(timeout=1)
+    assert learner.alive
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(300, reset_num_timesteps=False, callback=InterruptBoth(learner._process.pid, 100))
+    assert model._learner is learner and learner.alive and idle(model)
+    updates = model._n_updates
+    model.learn(60, reset_num_timesteps=False)
+    assert model._learner is learner and model._n_updates > updates
