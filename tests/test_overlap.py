@@ -190,8 +190,16 @@ class InterruptBoth(BaseCallback):
         return True
 
 
-def test_ctrl_c_stops_learn_and_the_learner_process_survives_it_for_the_next_learn():
-    model = toy_model(overlap_learning=True).learn(60)
+@pytest.fixture
+def ctrl_c_raises():
+    """Python's own SIGINT handler, as in a terminal: a background job (CI's) inherits SIGINT ignored."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_stops_learn_and_the_learner_process_survives_it_for_the_next_learn(ctrl_c_raises):
+    model = toy_model(overlap_learning=True).learn(60)  # the learner starts with SIGINT handled, not ignored
     learner = model._learner
     os.kill(learner._process.pid, signal.SIGINT)  # while it waits for a round
     learner._process.join(timeout=1)
