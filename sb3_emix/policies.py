@@ -378,7 +378,8 @@ class SurpriseMixer(nn.Module):
         :meth:`forward` calls would give, with each step's state and sigma shares computed once.
         The second is computed without autograd: no reading backpropagates through it (``frozen``
         uses neither's gradient, ``detached`` needs this network's second energy only for its
-        diagnostics), and not recording its graph takes about 7% off EMIX's gradient step.
+        diagnostics), and not recording its graph shortens EMIX's gradient step
+        (docs/benchmarks.md, "What each change bought").
 
         :param state: [B, T+1, S] global states of whole episodes
         :param sigma: [B, T+1, N] observation stds

@@ -282,6 +282,32 @@ def _check_kwargs(preset: dict[str, Any], key: str, allowed: list[str], path: Pa
         raise ValueError(f"preset file {path}: {key} has unknown keys {unknown}; {hint}: {', '.join(allowed)}")
 
 
+def read_data_file(path: Path, what: str) -> Any:
+    """
+    Parse a YAML (``.yaml``/``.yml``, needs PyYAML) or JSON (any other name) file, with errors
+    of one line that name the file.
+
+    :param path: the file
+    :param what: what the file is, for the messages (``"preset file"``)
+    :return: the parsed data, not yet checked
+    :raises ValueError: the file cannot be read or parsed
+    """
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise ValueError(f"cannot read {what} {path}: {error.strerror}") from error
+    yaml_file = path.suffix.lower() in (".yaml", ".yml")
+    if yaml_file:
+        try:
+            import yaml
+        except ImportError as error:
+            raise ValueError(f"{what} {path}: YAML needs PyYAML (pip install pyyaml); or use JSON") from error
+    try:
+        return yaml.safe_load(text) if yaml_file else json.loads(text)
+    except Exception as error:  # yaml.YAMLError or json.JSONDecodeError, both with a position
+        raise ValueError(f"{what} {path} cannot be parsed: {' '.join(str(error).split())}") from error
+
+
 def load_preset_file(path: str | os.PathLike) -> dict[str, Any]:
     """
     Read a preset from a JSON (``.json``) or YAML (``.yaml``/``.yml``, needs PyYAML) file of
@@ -292,24 +318,7 @@ def load_preset_file(path: str | os.PathLike) -> dict[str, Any]:
     :return: the preset, completed by :func:`complete_preset`, with classes imported
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise ValueError(f"cannot read preset file {path}: {error.strerror}") from error
-    if path.suffix.lower() in (".yaml", ".yml"):
-        try:
-            import yaml
-        except ImportError as error:
-            raise ValueError(f"preset file {path}: YAML needs PyYAML (pip install pyyaml); or use JSON") from error
-        try:
-            preset = yaml.safe_load(text)
-        except yaml.YAMLError as error:
-            raise ValueError(f"preset file {path} is not valid YAML: {error}") from error
-    else:
-        try:
-            preset = json.loads(text)
-        except json.JSONDecodeError as error:
-            raise ValueError(f"preset file {path} is not valid JSON ({error.msg}, line {error.lineno})") from error
+    preset = read_data_file(path, "preset file")
     if not isinstance(preset, dict):
         raise ValueError(f"preset file {path} must hold a mapping with keys {', '.join(PRESET_KEYS)}")
     unknown = sorted(set(preset) - set(PRESET_KEYS))

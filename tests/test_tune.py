@@ -251,6 +251,11 @@ def test_preset_file_errors_exit_2_with_one_line(tmp_path, capsys):
     assert "model_kwargs has unknown keys ['lr']" in err and "learning_rate" in err and err.count("\n") == 1
     assert main(["train", "--preset", "climbing", "--preset-file", str(bad)]) == 2
     assert "not both" in capsys.readouterr().err
+    for name, text in (("broken.json", '{"env": '), ("broken.yaml", "env: [1, 2")):
+        (tmp_path / name).write_text(text)
+        assert main(["train", "--preset-file", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err
+        assert f"preset file {tmp_path / name} cannot be parsed" in err and err.count("\n") == 1
 
 
 def test_optimization_history_and_importances_need_complete_trials(tmp_path):

@@ -15,7 +15,7 @@ from optuna.distributions import BaseDistribution, CategoricalDistribution, Floa
 
 from sb3_emix.emix import EMIX
 from sb3_emix.policies import MIXERS, SURPRISE_UPDATES
-from sb3_emix.presets import METHODS
+from sb3_emix.presets import METHODS, read_data_file
 
 # Hyperparameters a search space may hold. Model ones are EMIX arguments, policy ones go into
 # policy_kwargs; exploration_fraction is SB3 DQN's: exploration_steps = fraction x trial budget,
@@ -172,19 +172,9 @@ def read_search_space_file(path: str | os.PathLike) -> dict[str, Any]:
     """
     path = Path(path)
     try:
-        text = path.read_text()
-    except OSError as error:
-        raise TuneError(f"cannot read search-space file {path}: {error.strerror}") from error
-    try:
-        if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml  # comes with Optuna
-
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-    except Exception as error:  # yaml.YAMLError or json.JSONDecodeError, both with a position
-        reason = " ".join(str(error).split())
-        raise TuneError(f"search-space file {path} cannot be parsed: {reason}") from error
+        data = read_data_file(path, "search-space file")
+    except ValueError as error:
+        raise TuneError(str(error)) from error
     if not isinstance(data, dict):
         raise TuneError(f"search-space file {path} must hold a mapping of parameter names to entries")
     return data
