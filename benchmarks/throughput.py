@@ -426,11 +426,9 @@ def main() -> None:
         row: dict[str, Any] = {}
         row["env_only_sps"] = median_of(args.repeats, env_only, task, env_steps)
         row["acting_sps"] = median_of(args.repeats, acting_only, task, act_steps)
-        row["train_default_sps"] = median_of(args.repeats, training, task, train_steps)
         row["train_every_4_episodes_sps"] = median_of(
             args.repeats, training, task, train_steps, train_freq=(4, "episode")
         )
-        row["train_default_over_env_only"] = row["train_default_sps"] / row["env_only_sps"]
         # Issue 9's targets: the paper's cadence, EMIX's defaults and the QMIX setting, with the
         # gradient steps in the learner process (overlap_learning) and without, and with four env
         # copies (still one gradient step per collected episode).
@@ -441,6 +439,9 @@ def main() -> None:
             row[f"train_{method}_overlap_n_envs_4_sps"] = median_of(
                 args.repeats, training, task, train_steps, overlap_learning=True, n_envs=4, **settings
             )
+        # EMIX's target row is its defaults at the default cadence: the same measurement.
+        row["train_default_sps"] = row["train_EMIX_sequential_sps"]
+        row["train_default_over_env_only"] = row["train_default_sps"] / row["env_only_sps"]
         row["learner_start_s"] = median_of(args.repeats, learner_start_s, task)
         row["learner_ms"] = {
             method: learner_ms(task, settings, max(5, int(20 * scale)))
