@@ -28,7 +28,7 @@ def main() -> None:
     parser.add_argument(
         "--methods",
         nargs="+",
-        default=["QMIX", "TwinQMIX", "EMIX-detached", "EMIX-frozen"],
+        default=["QMIX", "TwinQMIX", "EMIX-frozen", "EMIX-scaled"],
     )
     args = parser.parse_args()
     sys.path[:0] = [args.root, str(Path(args.root) / "benchmarks")]

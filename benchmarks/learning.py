@@ -86,7 +86,8 @@ CSV_FIELDS = (
     "wall_time_s",
 )
 # The surprise term's train/ diagnostics (docs/metrics.md), averaged between evaluations.
-DIAGNOSTICS = ("energy_ratio", "energy_lag", "energy_temporal", "surprise_to_reward")
+# (energy_lag and energy_temporal stay CSV columns for runs of the retired trained readings.)
+DIAGNOSTICS = ("energy_ratio", "surprise_to_reward")
 # The paper's methods, EMIX under each reading of its surprise term (docs/algorithm.md), and overlap_learning.
 BENCH_METHODS: dict[str, dict[str, Any]] = {
     **METHODS,
@@ -517,9 +518,7 @@ def plot_results(rows: Sequence[dict[str, Any]], out_dir: Path, tasks: Sequence[
         return
     labels = {
         "energy_ratio": "E = lse' - lse",
-        "energy_lag": "lag: target - online at t+1",
-        "energy_temporal": "temporal: online t+1 - t",
-        "surprise_to_reward": "mean|beta E| / mean|r|",
+        "surprise_to_reward": "mean|surprise term| / mean|r|",
     }
     fig, axes = plt.subplots(len(DIAGNOSTICS), len(tasks), figsize=(5.5 * len(tasks), 3.2 * len(DIAGNOSTICS)))
     axes = np.asarray(axes).reshape(len(DIAGNOSTICS), len(tasks))

@@ -30,7 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import DEFAULT_LOG_INTERVAL, EMIX
 from sb3_emix.envs.mpe import mpe2_module_name
-from sb3_emix.policies import MIXERS, SURPRISE_UPDATES
+from sb3_emix.policies import MIXERS, REMOVED_SURPRISE_UPDATES, SURPRISE_UPDATES, removed_reading_message
 from sb3_emix.presets import DEFAULT_TIMESTEPS, METHODS, PRESETS, get_preset, load_preset_file, make_env, method_name
 from sb3_emix.vec_env import make_team_vec_env, team_env_settings
 
@@ -455,6 +455,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _surprise_reading(text: str) -> str:
+    # A retired reading gets its reason, not argparse's bare "invalid choice".
+    if text in REMOVED_SURPRISE_UPDATES:
+        raise argparse.ArgumentTypeError(removed_reading_message(text))
+    return text
+
+
 def _non_negative_int(text: str) -> int:
     value = int(text)
     if value < 0:
@@ -492,6 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     # The readings compared in docs/algorithm.md, "Readings of the surprise term".
     train_parser.add_argument(
         "--surprise-update",
+        type=_surprise_reading,
         choices=SURPRISE_UPDATES,
         help=f"reading of the surprise term (default: the preset's, else {_model_settings({})['surprise_update']}); "
         "see docs/algorithm.md",

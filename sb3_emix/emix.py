@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.buffers import EpisodeAccumulator, EpisodeBatch, EpisodeReplayBuffer
 from sb3_emix.learner import LearnerError, LearnerProcess
-from sb3_emix.policies import EMIXPolicy, RNNAgent
+from sb3_emix.policies import LOADABLE_AS, REMOVED_SURPRISE_UPDATES, EMIXPolicy, RNNAgent, removed_reading_message
 from sb3_emix.utils import atomic_save, deferred_interrupt
 from sb3_emix.vec_env import make_team_vec_env, team_env_settings
 
@@ -73,10 +73,10 @@ class EMIX(OffPolicyAlgorithm):
     :param gamma: discount factor
     :param beta: weight of the energy (surprise) term; 0 disables it
     :param surprise_update: how the paper's surprise term is read (``docs/algorithm.md``,
-        "Readings of the surprise term"): ``"detached"`` (the default: beta * lse on both sides;
-        the surprise mixer is trained by it, the agent and mixer only through Q_tot, as q enters
-        the surprise mixer detached) or ``"frozen"`` (Algorithm 1: the surprise mixer keeps its
-        initial weights and ``beta * E`` is a fixed term of the target)
+        "Readings of the surprise term"); in both the surprise mixer keeps its initial weights
+        (Algorithm 1): ``"frozen"`` (the default, the paper's: ``beta * E`` is added to the
+        target) or ``"scaled"`` (ours: standardised inputs and ``beta * rho_r * clip(E / rho_E,
+        -3, 3)``, so that beta is the term's size relative to a typical per-step reward)
     :param n_target_mixers: number m of target mixers; the TD target takes their minimum
     :param mixer: ``"qmix"`` (monotonic hypernetwork mixer) or ``"vdn"`` (sum)
     :param target_update_interval: collected episodes between target updates
@@ -125,7 +125,7 @@ class EMIX(OffPolicyAlgorithm):
         batch_size: int = 32,
         gamma: float = 0.99,
         beta: float = 0.01,
-        surprise_update: str = "detached",
+        surprise_update: str = "frozen",
         n_target_mixers: int = 2,
         mixer: str = "qmix",
         target_update_interval: int = 200,
@@ -308,37 +308,20 @@ class EMIX(OffPolicyAlgorithm):
             # Only a true terminal stops bootstrapping; a time limit (truncation) bootstraps.
             target = batch.rewards + self.gamma * (1.0 - batch.terminated) * q_tot_next  # [B, T]
 
-        pred = q_tot
         stats: dict[str, th.Tensor] = {}
         if policy.use_surprise:
-            beta, reading, alive = self.beta, policy.surprise_update, batch.alive
-            sigma = batch.obs.std(-1, correction=0)  # [B, T+1, N] within each agent's observation
-            if reading == "frozen":
-                # Algorithm 1: only theta is updated; E is a stop-gradient term of the target. With
-                # the surprise mixer never trained, its target is itself: both energies in one pass.
-                with th.no_grad():
-                    lse, lse_next = policy.surprise_mixer.energy_pair(batch.state, sigma, alive, q, q_next)
-                lse_next_online = lse_next
-                target = target + beta * (lse_next - lse)
-            else:
-                # q enters detached: the agent and mixer learn through Q_tot alone, the paper's
-                # gradient (appendix, "EMIXgrad"). lse' of the online network is only the diagnostics'
-                # (the lag/temporal split); energy_pair returns it without gradient.
-                lse, lse_next_online = policy.surprise_mixer.energy_pair(batch.state, sigma, alive, q.detach(), q_next)
-                with th.no_grad():
-                    lse_next = policy.surprise_mixer_target(batch.state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:])
-                pred = pred + beta * lse
-                target = target + beta * lse_next
-            energy = lse_next - lse.detach()  # E = lse' - lse = lag + temporal
+            with th.no_grad():
+                # Algorithm 1: only theta is updated; E is a stop-gradient term of the target, and
+                # the surprise mixer, never trained, is its own target.
+                energy, term = self._surprise_term(batch, q, q_next)  # [B, T]
+            target = target + term
             stats.update(
                 energy_ratio=(energy * mask).sum() / n_real,
-                energy_lag=((lse_next - lse_next_online) * mask).sum() / n_real,
-                energy_temporal=((lse_next_online - lse.detach()) * mask).sum() / n_real,
-                surprise_abs=(beta * energy.abs() * mask).sum() / n_real,
+                surprise_abs=(term.abs() * mask).sum() / n_real,
                 reward_abs=(batch.rewards.abs() * mask).sum() / n_real,
             )
 
-        td = (pred - target) * mask
+        td = (q_tot - target) * mask
         loss = (td**2).sum() / n_real
         stats.update(
             loss=loss.detach(),
@@ -347,6 +330,38 @@ class EMIX(OffPolicyAlgorithm):
             target_mean=(target * mask).sum() / n_real,
         )
         return loss, stats
+
+    def _surprise_term(self, batch: EpisodeBatch, q: th.Tensor, q_next: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The energy E = lse' - lse of the fixed surprise mixer and the term the TD target adds.
+
+        ``frozen``: ``beta * E`` on the raw inputs. ``scaled``: the inputs standardised by running
+        statistics and ``beta * rho_r * clip(E / rho_E, -c, c)``; this batch updates the
+        statistics first (:class:`~sb3_emix.policies.SurpriseScale`).
+
+        :param batch: sampled episodes
+        :param q: [B, T, N] Q-values of the actions taken
+        :param q_next: [B, T, N] target Q-values of the next actions
+        :return: E and the term, each [B, T]
+        """
+        policy, t, alive = self.policy, batch.rewards.shape[1], batch.alive
+        sigma = batch.obs.std(-1, correction=0)  # [B, T+1, N] within each agent's observation
+        state = batch.state
+        scale = policy.surprise_scale
+        if scale is not None:
+            agent_steps = batch.mask.unsqueeze(-1) * alive[:, :t]  # [B, T, N] alive agents of real steps
+            scale.reward.update(batch.rewards, batch.mask)
+            scale.state.update(state[:, :t], batch.mask)
+            scale.q.update(q, agent_steps)
+            scale.sigma.update(sigma[:, :t], agent_steps)
+            state, sigma = scale.state.standardise(state), scale.sigma.standardise(sigma)
+            q, q_next = scale.q.standardise(q), scale.q.standardise(q_next)
+        lse, lse_next = policy.surprise_mixer.energy_pair(state, sigma, alive, q, q_next)
+        energy = lse_next - lse
+        if scale is None:
+            return energy, self.beta * energy
+        scale.energy.update(energy, batch.mask)
+        return energy, scale.term(energy, self.beta)
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """
@@ -774,6 +789,15 @@ class EMIX(OffPolicyAlgorithm):
         :param device: where to put them
         """
         self._finish_learning(take_optimizer=True)
+        if isinstance(load_path_or_dict, dict):
+            policy_state = load_path_or_dict.get("policy", {})
+            retired = [key for key in policy_state if key.startswith("surprise_mixer_target.")]
+            if retired:
+                # A checkpoint of the retired `detached` reading, loaded as `frozen` (EMIX.load says
+                # how): its target surprise mixer goes, and so does its optimizer state, whose
+                # parameter groups held the surprise mixer too.
+                load_path_or_dict = {"policy": {k: v for k, v in policy_state.items() if k not in retired}}
+                exact_match = False
         super().set_parameters(load_path_or_dict, exact_match, device)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -854,6 +878,18 @@ class EMIX(OffPolicyAlgorithm):
                 f"Could not read the checkpoint {path}: the file is corrupted or truncated "
                 f"({type(error).__name__}: {error}). Use another checkpoint; the file was not changed."
             ) from error
+        saved_reading = (data.get("policy_kwargs") or {}).get("surprise_update")
+        if saved_reading in REMOVED_SURPRISE_UPDATES:
+            load_as = LOADABLE_AS.get(saved_reading)
+            if load_as is None or kwargs.get("surprise_update") != load_as:
+                message = removed_reading_message(saved_reading, loading=True)
+                raise ValueError(f"{path}: {message} The file was not changed.")
+            # Built as the reading it is loaded as; set_parameters drops the retired reading's extra state.
+            kwargs.pop("surprise_update")
+            custom_objects = {
+                **(custom_objects or {}),
+                "policy_kwargs": {**data["policy_kwargs"], "surprise_update": load_as},
+            }
         check_structure_unchanged(data, kwargs, path)
         # Env settings, not the model's: they shape the team env only.
         team = {**legacy_team_settings(data), **data.get("_team_env_settings", {})}

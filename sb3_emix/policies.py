@@ -17,10 +17,10 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
-# Readings of the paper's surprise term (docs/algorithm.md, "Readings of the surprise term").
-# The default first: chosen by the pre-registered comparison of docs/results.md (issue 8).
-SURPRISE_UPDATES = ("detached", "frozen")
-# Readings that were compared and removed (docs/results.md, issue 8), with the reason a user is told.
+# Readings of the paper's surprise term (docs/algorithm.md, "Readings of the surprise term"), the
+# default first. In every one the surprise mixer keeps its initial weights, as in the paper's Algorithm 1.
+SURPRISE_UPDATES = ("frozen", "scaled")
+# Readings that were compared and removed (docs/algorithm.md, "Retired readings"), with the reason a user is told.
 REMOVED_SURPRISE_UPDATES = {
     "joint": (
         "it trained the agent through the non-monotonic surprise mixer (q entered it with its gradient), "
@@ -30,7 +30,38 @@ REMOVED_SURPRISE_UPDATES = {
         "discounting lse' like a shaping potential (our reading, not the paper's) did not keep the energy "
         "term from swamping the reward on LBF, and 'detached' ranked above it on both tasks"
     ),
+    "detached": (
+        "it trained the surprise mixer, which the paper never does (Algorithm 1 updates theta only), and so the "
+        "surprise mixer absorbed Q's own TD error, its level drifted without bound, and beta cancelled under "
+        "RMSprop/Adam instead of sizing the term"
+    ),
 }
+# The reading a checkpoint of a removed reading can be loaded as, where one keeps its meaning: a
+# `detached` model's trained surprise mixer serves as the fixed one of `frozen` from then on.
+LOADABLE_AS = {"detached": "frozen"}
+
+
+def removed_reading_message(reading: str, loading: bool = False) -> str:
+    """
+    Why a removed reading of the surprise term is refused, and what to do instead.
+
+    :param reading: a key of :data:`REMOVED_SURPRISE_UPDATES`
+    :param loading: the reading comes from a checkpoint (the message then says how to load it, if it can be)
+    :return: the message
+    """
+    message = (
+        f"surprise_update={reading!r} was removed: {REMOVED_SURPRISE_UPDATES[reading]} "
+        f"(docs/algorithm.md, 'Retired readings'). Use one of {SURPRISE_UPDATES}."
+    )
+    if not loading:
+        return message
+    if reading in LOADABLE_AS:
+        return (
+            f"{message} To load this checkpoint anyway, pass surprise_update={LOADABLE_AS[reading]!r} to EMIX.load: "
+            "its trained surprise mixer then stays fixed, its target copy is dropped, and the optimizer starts "
+            "afresh (its state covered the surprise mixer too)."
+        )
+    return f"{message} A model trained with it cannot be loaded by this version of sb3_emix."
 
 
 class RNNAgent(nn.Module):
@@ -376,9 +407,8 @@ class SurpriseMixer(nn.Module):
         """
         The energy at steps ``0..T-1`` with ``q`` and at steps ``1..T`` with ``q_next``, as two
         :meth:`forward` calls would give, with each step's state and sigma shares computed once.
-        The second is computed without autograd: no reading backpropagates through it (``frozen``
-        uses neither's gradient, ``detached`` needs this network's second energy only for its
-        diagnostics), and not recording its graph shortens EMIX's gradient step
+        The second is computed without autograd (no reading backpropagates through it), which
+        shortens EMIX's gradient step when the first is called with autograd on
         (docs/benchmarks.md, "What each change bought").
 
         :param state: [B, T+1, S] global states of whole episodes
@@ -396,10 +426,104 @@ class SurpriseMixer(nn.Module):
         return energy, energy_next
 
 
+class RunningMoments(nn.Module):
+    """
+    Running mean and variance of weighted samples, kept as buffers: saved with the policy, moved
+    into shared memory with it (the learner process updates the main process's copy), and never
+    given a gradient. SB3's ``RunningMeanStd`` keeps numpy arrays outside the policy, so it could do
+    neither.
+
+    Each update averages one batch in with weight ``max(rate, 1 / updates)``: every batch counts
+    equally over the first ``1 / rate`` updates, then the average forgets with rate ``rate``, so the
+    statistics follow Q-values that grow during training.
+
+    :param shape: shape of one sample
+    :param rate: the weight of a new batch once ``1 / rate`` batches have been seen
+    """
+
+    def __init__(self, shape: tuple[int, ...] = (), rate: float = 0.01) -> None:
+        super().__init__()
+        self.rate = rate
+        self.register_buffer("mean", th.zeros(shape))
+        self.register_buffer("var", th.ones(shape))
+        self.register_buffer("count", th.zeros(()))
+
+    @th.no_grad()
+    def update(self, x: th.Tensor, weight: th.Tensor) -> None:
+        """
+        Average in one batch (in place, so a copy in shared memory sees it).
+
+        :param x: [..., *shape] samples
+        :param weight: [...] each sample's weight (the padding mask); a batch of weight 0 is skipped
+        """
+        total = weight.sum()
+        if total <= 0:
+            return
+        w = (weight / total).reshape(*weight.shape, *([1] * self.mean.dim()))
+        dims = tuple(range(weight.dim()))
+        batch_mean = (w * x).sum(dims)
+        batch_var = (w * (x - batch_mean) ** 2).sum(dims)
+        self.count.add_(1.0)
+        k = th.clamp(1.0 / self.count, min=self.rate)
+        delta = batch_mean - self.mean
+        # The weighted combination of the two (mean, second moment) pairs, as variance around the new mean.
+        self.var.copy_((1 - k) * self.var + k * batch_var + k * (1 - k) * delta**2)
+        self.mean.add_(k * delta)
+
+    def rms(self) -> th.Tensor:
+        """The root mean square sqrt(mean^2 + var)."""
+        return th.sqrt(self.mean**2 + self.var)
+
+    def standardise(self, x: th.Tensor) -> th.Tensor:
+        """
+        ``(x - mean) / sqrt(var + 1e-8)``, clipped to +-10 (SB3's ``VecNormalize`` defaults).
+
+        :param x: [..., *shape]
+        :return: the standardised samples
+        """
+        return ((x - self.mean) / th.sqrt(self.var + 1e-8)).clamp(-10.0, 10.0)
+
+
+class SurpriseScale(nn.Module):
+    """
+    The running statistics of the ``scaled`` reading (docs/algorithm.md): the surprise mixer's
+    inputs (state, q, sigma) standardised, and the term ``beta * rho_r * clip(E / rho_E, -c, c)``
+    with rho_r, rho_E running RMS of the per-step team reward and of E.
+
+    :param state_dim: state size S
+    """
+
+    # E / rho_E has RMS 1 by construction: a clip at 3 leaves typical values alone and bounds
+    # the term of an outlier at 3 * beta * rho_r.
+    CLIP = 3.0
+    # Only keeps E / rho_E defined when every energy seen was 0 (no agent alive anywhere); a
+    # random network on standardised inputs gives energies of RMS 0.01-1. rho_r needs no floor: a
+    # zero reward RMS makes the term 0, and a floor in reward units would differ per task.
+    ENERGY_RMS_FLOOR = 1e-6
+
+    def __init__(self, state_dim: int) -> None:
+        super().__init__()
+        self.state = RunningMoments((state_dim,))
+        self.q = RunningMoments()
+        self.sigma = RunningMoments()
+        self.reward = RunningMoments()
+        self.energy = RunningMoments()
+
+    def term(self, energy: th.Tensor, beta: float) -> th.Tensor:
+        """
+        :param energy: [...] E = lse' - lse
+        :param beta: the term's size relative to a typical per-step reward
+        :return: [...] ``beta * rho_r * clip(E / rho_E, -c, c)``
+        """
+        rho_e = self.energy.rms().clamp(min=self.ENERGY_RMS_FLOOR)
+        return beta * self.reward.rms() * (energy / rho_e).clamp(-self.CLIP, self.CLIP)
+
+
 class EMIXPolicy(BasePolicy):
     """
     Policy owning every EMIX network: the agent and its target, the mixer and ``n_target_mixers``
-    target mixers, the surprise mixer and its target, and one optimizer over the online three.
+    target mixers, the surprise mixer (fixed: it is its own target), the ``scaled`` reading's
+    running statistics, and one optimizer over the agent and the mixer.
 
     :param observation_space: the team VecEnv's Dict observation space
     :param action_space: the team VecEnv's ``MultiDiscrete([A] * N)`` action space
@@ -410,9 +534,9 @@ class EMIXPolicy(BasePolicy):
         from ``mixer_embed_dim`` and ``hypernet_dim``)
     :param n_target_mixers: number m of target mixers (Maxmin over them)
     :param use_surprise: build the surprise mixers (``beta > 0``)
-    :param surprise_update: reading of the surprise term, one of :data:`SURPRISE_UPDATES`; with
-        ``"frozen"`` the surprise mixer keeps its initial weights (it is not optimised and serves
-        as its own target); with ``"detached"`` it is trained and has a target copy
+    :param surprise_update: reading of the surprise term, one of :data:`SURPRISE_UPDATES`; in
+        both the surprise mixer keeps its initial weights (it is not optimised and serves as its
+        own target), and ``"scaled"`` adds :class:`SurpriseScale`'s running statistics
     :param agent_hidden_dim: GRU hidden size of the agent
     :param mixer_embed_dim: QMIX mixing embedding size
     :param hypernet_dim: QMIX hypernetwork hidden size
@@ -431,7 +555,7 @@ class EMIXPolicy(BasePolicy):
         mixer_kwargs: dict[str, Any] | None = None,
         n_target_mixers: int = 2,
         use_surprise: bool = True,
-        surprise_update: str = "detached",
+        surprise_update: str = "frozen",
         agent_hidden_dim: int = 64,
         mixer_embed_dim: int = 32,
         hypernet_dim: int = 64,
@@ -448,11 +572,7 @@ class EMIXPolicy(BasePolicy):
         elif not (isinstance(mixer_class, type) and issubclass(mixer_class, Mixer)):
             raise TypeError(f"mixer_class must be a subclass of sb3_emix.policies.Mixer, got {mixer_class!r}")
         if surprise_update in REMOVED_SURPRISE_UPDATES:
-            raise ValueError(
-                f"surprise_update={surprise_update!r} was removed: {REMOVED_SURPRISE_UPDATES[surprise_update]} "
-                f"(docs/results.md, 'The surprise term'). Use one of {SURPRISE_UPDATES}. A model trained with it "
-                "cannot be loaded by this version of sb3_emix."
-            )
+            raise ValueError(removed_reading_message(surprise_update))
         if surprise_update not in SURPRISE_UPDATES:
             raise ValueError(f"surprise_update must be one of {SURPRISE_UPDATES}, got {surprise_update!r}")
         if n_target_mixers < 1:
@@ -487,24 +607,14 @@ class EMIXPolicy(BasePolicy):
         self.agent_target = RNNAgent(self.obs_dim, self.n_actions, self.n_agents, agent_hidden_dim)
         self.mixer = self._make_mixer(1)
         self.mixer_targets = self._make_mixer(n_target_mixers)
-        online = [self.agent, self.mixer]
-        self.surprise_mixer = self.surprise_mixer_target = None
-        trains_surprise = use_surprise and surprise_update != "frozen"
-        if use_surprise:
-            self.surprise_mixer = SurpriseMixer(self.state_dim, surprise_hidden_dim)
-        if trains_surprise:
-            self.surprise_mixer_target = SurpriseMixer(self.state_dim, surprise_hidden_dim)
-            online.append(self.surprise_mixer)
-        self.online_parameters = [p for module in online for p in module.parameters()]
+        self.surprise_mixer = SurpriseMixer(self.state_dim, surprise_hidden_dim) if use_surprise else None
+        use_scale = use_surprise and surprise_update == "scaled"
+        self.surprise_scale = SurpriseScale(self.state_dim) if use_scale else None
+        self.online_parameters = [p for module in (self.agent, self.mixer) for p in module.parameters()]
         self.agent_target.load_state_dict(self.agent.state_dict())
         for head in range(n_target_mixers):
             self.mixer_targets.copy_head_from(self.mixer, head)
-        frozen = None
-        if trains_surprise:
-            self.surprise_mixer_target.load_state_dict(self.surprise_mixer.state_dict())
-        elif use_surprise:
-            frozen = self.surprise_mixer
-        for module in (self.agent_target, self.mixer_targets, self.surprise_mixer_target, frozen):
+        for module in (self.agent_target, self.mixer_targets, self.surprise_mixer):
             if module is not None:
                 module.requires_grad_(False)
         self.optimizer = self.optimizer_class(self.online_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)
@@ -521,15 +631,13 @@ class EMIXPolicy(BasePolicy):
 
     def update_targets(self, mixer_head: int) -> None:
         """
-        Copy agent -> target agent, surprise mixer -> its target (if it is trained), and the mixer
-        into one target head, so the m target mixers hold the m most recent mixer snapshots (round robin).
+        Copy agent -> target agent and the mixer into one target head, so the m target mixers hold
+        the m most recent mixer snapshots (round robin). The surprise mixer is fixed: its own target.
 
         :param mixer_head: which target mixer receives the snapshot
         """
         self.agent_target.load_state_dict(self.agent.state_dict())
         self.mixer_targets.copy_head_from(self.mixer, mixer_head)
-        if self.surprise_mixer_target is not None:
-            self.surprise_mixer_target.load_state_dict(self.surprise_mixer.state_dict())
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -111,6 +111,23 @@ PRESETS: dict[str, dict[str, Any]] = {
             "(VDN) of the maximum 1.0 in 500k steps on seed 0; EMIX's default beta=0.01 stays at 0.0."
         ),
     },
+    "lbf-5x5-2p-1f-coop": {
+        "env": "sb3_emix.envs:LBFParallelEnv",
+        "env_kwargs": {"env_id": "Foraging-5x5-2p-1f-coop-v3"},
+        "team_kwargs": {},
+        # The 8x8 preset's settings with epsilon annealed over half the budget, as there: a sparse
+        # task small enough for ten seeds on two cores (the surprise comparison's pre-screen).
+        "model_kwargs": {
+            "learning_rate": 5e-4,
+            "exploration_steps": 50_000,
+            "policy_kwargs": {"optimizer_class": th.optim.Adam},
+        },
+        "timesteps": 100_000,
+        "description": (
+            "Level-Based Foraging 5x5, 2 players, 1 food, cooperative (both must load): sparse reward, "
+            "at most 1.0 per episode. Adam, lr 5e-4, epsilon over 50k steps; untuned."
+        ),
+    },
     "rware-tiny-2ag": {
         "env": "sb3_emix.envs:RwareParallelEnv",
         "env_kwargs": {"env_id": "rware-tiny-2ag-v2"},

@@ -127,7 +127,7 @@ def test_a_qmix_run_is_titled_and_summarised_as_qmix(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "summary.json").read_text())["method"] == "QMIX"
 
 
-@pytest.mark.parametrize("surprise_update", [None, "detached"])
+@pytest.mark.parametrize("surprise_update", [None, "scaled"])
 def test_surprise_update_reaches_the_model_and_is_left_to_emix_when_not_given(tmp_path, surprise_update):
     argv = ["train", "--preset", "climbing", "--timesteps", "5", "--eval-episodes", "1", "--output", str(tmp_path)]
     assert main(argv + (["--surprise-update", surprise_update] if surprise_update else [])) == 0
@@ -137,6 +137,12 @@ def test_surprise_update_reaches_the_model_and_is_left_to_emix_when_not_given(tm
     expected = surprise_update or _model_settings({})["surprise_update"]
     assert settings["model_settings"]["surprise_update"] == expected
     assert EMIX.load(tmp_path / "model.zip").policy.surprise_update == expected
+
+
+def test_a_retired_reading_on_the_command_line_is_refused_with_its_reason(capsys):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--surprise-update", "detached"])
+    assert "surprise_update='detached' was removed: it trained the surprise mixer" in capsys.readouterr().err
 
 
 def test_mixer_choices_come_from_the_registry(monkeypatch):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch as th
 from conftest import toy_model
 from toy_env import ToyEnv
 
@@ -10,9 +11,9 @@ from sb3_emix import EMIX, make_team_vec_env
 
 
 def test_the_algorithm_reads_its_structure_from_the_policy():
-    model = toy_model(n_target_mixers=3, surprise_update="detached")
+    model = toy_model(n_target_mixers=3, surprise_update="scaled")
     assert model.n_target_mixers == model.policy.n_target_mixers == 3
-    assert model.surprise_update == model.policy.surprise_update == "detached"
+    assert model.surprise_update == model.policy.surprise_update == "scaled"
     assert model.mixer == "qmix"
 
 
@@ -21,7 +22,7 @@ def test_the_algorithm_reads_its_structure_from_the_policy():
     [
         (dict(beta=0.0), dict(beta=0.01), "trained with beta=0 and has no surprise mixer"),
         (dict(n_target_mixers=2), dict(n_target_mixers=3), "built with n_target_mixers=2"),
-        (dict(surprise_update="detached"), dict(surprise_update="frozen"), "built with surprise_update='detached'"),
+        (dict(surprise_update="scaled"), dict(surprise_update="frozen"), "built with surprise_update='scaled'"),
     ],
 )
 def test_a_load_cannot_change_the_networks_structure(tmp_path, saved, override, words):
@@ -61,17 +62,57 @@ def test_team_settings_given_beside_a_team_vec_env_must_match_it():
     toy_model(team, reward_aggregation="sum")
 
 
-def test_a_removed_reading_is_refused_with_its_reason_on_construction_and_on_load(tmp_path):
+@pytest.mark.parametrize("reading", ["joint", "potential", "detached"])
+def test_a_removed_reading_is_refused_with_its_reason(reading):
+    from sb3_emix.policies import REMOVED_SURPRISE_UPDATES
+
+    with pytest.raises(ValueError, match=f"surprise_update='{reading}' was removed: ") as error:
+        toy_model(surprise_update=reading)
+    assert REMOVED_SURPRISE_UPDATES[reading] in str(error.value)
+
+
+def retired_checkpoint(tmp_path, reading: str):
+    """A checkpoint as sb3_emix saved it under a trained reading: a target surprise mixer, and an
+    optimizer over the surprise mixer too."""
     from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 
-    with pytest.raises(ValueError, match="surprise_update='joint' was removed: it trained the agent through"):
-        toy_model(surprise_update="joint")
-    # A checkpoint saved with it (as sb3_emix could before): its settings rewritten to the removed reading.
-    toy_model(surprise_update="detached").save(tmp_path / "m.zip")
+    model = toy_model(beta=0.1)
+    model.save(tmp_path / "m.zip")
     data, params, _ = load_from_zip_file(tmp_path / "m.zip")
-    data["policy_kwargs"]["surprise_update"] = "joint"
+    data["policy_kwargs"]["surprise_update"] = reading
+    with th.no_grad():
+        for p in model.policy.surprise_mixer.parameters():
+            p.add_(0.5)  # trained: it differs from any fresh initialisation
+    surprise = model.policy.surprise_mixer.state_dict()
+    params["policy"].update({f"surprise_mixer.{k}": v for k, v in surprise.items()})
+    params["policy"].update({f"surprise_mixer_target.{k}": v.clone() for k, v in surprise.items()})
+    trained = [*model.policy.online_parameters, *model.policy.surprise_mixer.parameters()]
+    optimizer = th.optim.RMSprop(trained, lr=5e-4)
+    sum(p.sum() for p in trained).backward()
+    optimizer.step()
+    params["policy.optimizer"] = optimizer.state_dict()
     save_to_zip_file(tmp_path / "old.zip", data=data, params=params)
-    before = (tmp_path / "old.zip").read_bytes()
-    with pytest.raises(ValueError, match="was removed.*cannot be loaded by this version"):
-        EMIX.load(tmp_path / "old.zip")
-    assert (tmp_path / "old.zip").read_bytes() == before
+    return tmp_path / "old.zip", surprise
+
+
+@pytest.mark.parametrize("reading", ["joint", "detached"])
+def test_a_checkpoint_of_a_removed_reading_says_why_and_how_to_load_it(tmp_path, reading):
+    path, _ = retired_checkpoint(tmp_path, reading)
+    before = path.read_bytes()
+    advice = "pass surprise_update='frozen' to EMIX.load" if reading == "detached" else "cannot be loaded"
+    with pytest.raises(ValueError, match=f"was removed.*{advice}"):
+        EMIX.load(path)
+    assert path.read_bytes() == before
+    with pytest.raises(ValueError, match="was removed"):
+        EMIX.load(path, surprise_update="scaled")
+
+
+def test_a_detached_checkpoint_loads_as_frozen_with_its_trained_surprise_mixer_fixed(tmp_path):
+    path, surprise = retired_checkpoint(tmp_path, "detached")
+    model = EMIX.load(path, env=ToyEnv(), surprise_update="frozen", device="cpu")
+    assert model.surprise_update == "frozen"
+    for key, value in model.policy.surprise_mixer.state_dict().items():
+        assert th.equal(value, surprise[key]), key
+    model.learn(60)
+    for key, value in model.policy.surprise_mixer.state_dict().items():
+        assert th.equal(value, surprise[key]), key

@@ -64,16 +64,11 @@ def model_for(surprise_update: str, n_target_mixers: int):
     policy = model.policy.double()
     th.manual_seed(1)
     with th.no_grad():
-        targets = [policy.agent_target, policy.mixer_targets]
-        if policy.surprise_mixer_target is not None:
-            targets.append(policy.surprise_mixer_target)
-        for module in targets:
+        for module in (policy.agent_target, policy.mixer_targets):
             for p in module.parameters():
                 p.add_(0.3 * th.randn_like(p))
         # Spread V_surp so its logsumexp is far from a constant and the energy term matters.
-        for mixer in (policy.surprise_mixer, policy.surprise_mixer_target):
-            if mixer is not None:
-                mixer.main_net[2].weight.mul_(8.0)
+        policy.surprise_mixer.main_net[2].weight.mul_(8.0)
     return model
 
 
@@ -123,19 +118,21 @@ def reference_loss(model, batch: EpisodeBatch) -> th.Tensor:
         hidden = th.nn.functional.elu(q_vec @ w1 + b1)
         return (hidden * w2).sum() + v
 
-    def energy(net, s: th.Tensor, qs: list, obs: th.Tensor, alive: th.Tensor) -> th.Tensor:
+    def sigma_of(obs: th.Tensor) -> th.Tensor:
+        """Std (correction 0) over one agent's observation features."""
+        return ((obs - obs.mean()) ** 2).mean().sqrt()
+
+    def energy(net, s: th.Tensor, qs: list, sigmas: list, alive: th.Tensor) -> th.Tensor:
         """log sum_n exp V_n over the alive agents, V from the dense layers; 0 with nobody alive."""
         terms = []
         for n in range(N):
             if not alive[n]:
                 continue
-            o = obs[n]
-            sigma = ((o - o.mean()) ** 2).mean().sqrt()
             features = th.cat(
                 [
                     th.relu(net.state_net[0](s)),
                     th.relu(net.q_net[0](qs[n].reshape(1))),
-                    th.relu(net.surp_net[0](sigma.reshape(1))),
+                    th.relu(net.surp_net[0](sigmas[n].reshape(1))),
                 ]
             )
             terms.append(net.main_net[2](th.relu(net.main_net[0](features)))[0])
@@ -144,43 +141,64 @@ def reference_loss(model, batch: EpisodeBatch) -> th.Tensor:
         return th.log(sum(th.exp(v) for v in terms))
 
     q_online, q_target = unroll(agent), unroll(policy.agent_target)
-    surprise_target = policy.surprise_mixer_target if reading != "frozen" else policy.surprise_mixer
-    total, count = th.zeros((), dtype=th.float64), 0.0
-    for b in range(B):
-        for t in range(T):
-            if batch.mask[b, t] == 0:
-                continue
-            count += 1.0
-            q = [q_online[b][t][n][batch.actions[b, t, n]] for n in range(N)]
-            q_next = []
-            for n in range(N):
-                scores = [float(q_online[b][t + 1][n][a].detach()) for a in range(n_actions)]
-                best = max((a for a in range(n_actions) if batch.action_mask[b, t + 1, n, a]), key=lambda a: scores[a])
-                q_next.append(q_target[b][t + 1][n][best].detach())
-            s, s_next = batch.state[b, t], batch.state[b, t + 1]
-            q_tot = mix(policy.mixer, 0, q, s)
-            q_tot_next = min(mix(policy.mixer_targets, i, q_next, s_next) for i in range(policy.n_target_mixers))
-            alive_next = 1.0 - float(batch.terminated[b, t])
-            y = batch.rewards[b, t] + GAMMA * alive_next * q_tot_next
-            pred = q_tot
-            if policy.use_surprise:
-                lse_next = energy(surprise_target, s_next, q_next, batch.obs[b, t + 1], batch.alive[b, t + 1]).detach()
-                # q enters the surprise mixer detached in every reading: the agent learns through Q_tot.
-                lse = energy(policy.surprise_mixer, s, [x.detach() for x in q], batch.obs[b, t], batch.alive[b, t])
-                if reading == "frozen":
-                    y = y + BETA * (lse_next - lse.detach())
-                else:
-                    pred = pred + BETA * lse
-                    y = y + BETA * lse_next
-            total = total + (pred - y.detach()) ** 2
-    return total / count
+    steps = [(b, t) for b in range(B) for t in range(T) if batch.mask[b, t] != 0]
+    taken, chosen_next = {}, {}
+    for b, t in steps:
+        taken[b, t] = [q_online[b][t][n][batch.actions[b, t, n]] for n in range(N)]
+        chosen = []
+        for n in range(N):
+            scores = [float(q_online[b][t + 1][n][a].detach()) for a in range(n_actions)]
+            best = max((a for a in range(n_actions) if batch.action_mask[b, t + 1, n, a]), key=lambda a: scores[a])
+            chosen.append(q_target[b][t + 1][n][best].detach())
+        chosen_next[b, t] = chosen
+
+    def identity(x: th.Tensor) -> th.Tensor:
+        return x
+
+    standard_state = standard_q = standard_sigma = identity
+    if reading == "scaled":
+        # A fresh model: its statistics are this batch's, over real steps (and alive agents).
+        def standardiser(samples: list[th.Tensor]):
+            stacked = th.stack([x.detach() for x in samples])
+            mean = stacked.mean(0)
+            var = ((stacked - mean) ** 2).mean(0)
+            return lambda x: th.clamp((x - mean) / th.sqrt(var + 1e-8), -10.0, 10.0)
+
+        agent_steps = [(b, t, n) for b, t in steps for n in range(N) if batch.alive[b, t, n]]
+        standard_state = standardiser([batch.state[b, t] for b, t in steps])
+        standard_q = standardiser([taken[b, t][n] for b, t, n in agent_steps])
+        standard_sigma = standardiser([sigma_of(batch.obs[b, t, n]) for b, t, n in agent_steps])
+
+    energies = {}
+    for b, t in steps:
+        lse = []
+        for u, qs in ((t, [x.detach() for x in taken[b, t]]), (t + 1, chosen_next[b, t])):
+            sigmas = [standard_sigma(sigma_of(batch.obs[b, u, n])) for n in range(N)]
+            s = standard_state(batch.state[b, u])
+            lse.append(energy(policy.surprise_mixer, s, [standard_q(x) for x in qs], sigmas, batch.alive[b, u]))
+        energies[b, t] = (lse[1] - lse[0]).detach()
+    if reading == "scaled":
+        rho_r = math.sqrt(sum(float(batch.rewards[b, t]) ** 2 for b, t in steps) / len(steps))
+        rho_e = max(math.sqrt(sum(float(e) ** 2 for e in energies.values()) / len(steps)), 1e-6)
+
+    total = th.zeros((), dtype=th.float64)
+    for b, t in steps:
+        s, s_next = batch.state[b, t], batch.state[b, t + 1]
+        q_tot = mix(policy.mixer, 0, taken[b, t], s)
+        q_tot_next = min(mix(policy.mixer_targets, i, chosen_next[b, t], s_next) for i in range(policy.n_target_mixers))
+        alive_next = 1.0 - float(batch.terminated[b, t])
+        y = batch.rewards[b, t] + GAMMA * alive_next * q_tot_next
+        if policy.use_surprise and reading == "frozen":
+            y = y + BETA * energies[b, t]
+        elif policy.use_surprise:
+            y = y + BETA * rho_r * min(max(float(energies[b, t]) / rho_e, -3.0), 3.0)
+        total = total + (q_tot - y.detach()) ** 2
+    return total / len(steps)
 
 
 def trainable(model) -> dict[str, list[th.nn.Parameter]]:
     policy = model.policy
-    groups = {"agent": list(policy.agent.parameters()), "mixer": list(policy.mixer.parameters())}
-    groups["surprise"] = [p for p in policy.surprise_mixer.parameters() if p.requires_grad]
-    return groups
+    return {"agent": list(policy.agent.parameters()), "mixer": list(policy.mixer.parameters())}
 
 
 @pytest.mark.parametrize("n_target_mixers", [1, 2, 3])
@@ -189,52 +207,41 @@ def test_loss_and_gradients_equal_the_reference(surprise_update, n_target_mixers
     model = model_for(surprise_update, n_target_mixers)
     policy = model.policy
     batch = synthetic_batch(policy.obs_dim, policy.state_dim, policy.n_actions)
-    loss, stats = model._loss(batch)
     expected = reference_loss(model, batch)
+    loss, stats = model._loss(batch)
     assert math.isfinite(expected.item()) and expected.item() > 0
     th.testing.assert_close(loss, expected, rtol=1e-7, atol=1e-7)
+    assert not any(p.requires_grad for p in policy.surprise_mixer.parameters())
     for name, params in trainable(model).items():
-        if not params:
-            assert surprise_update == "frozen" and name == "surprise"
-            continue
         grads = th.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
         expected_grads = th.autograd.grad(expected, params, retain_graph=True, allow_unused=True)
         for g, e in zip(grads, expected_grads):
             g = th.zeros_like(e) if g is None else g
             e = th.zeros_like(g) if e is None else e
             th.testing.assert_close(g, e, rtol=1e-5, atol=1e-7, msg=f"{surprise_update}: {name} gradient")
-    assert set(stats) >= {"energy_ratio", "energy_lag", "energy_temporal", "surprise_abs", "reward_abs"}
+    assert set(stats) >= {"energy_ratio", "surprise_abs", "reward_abs"}
 
 
-def test_frozen_surprise_mixer_keeps_its_weights_and_is_its_own_target():
-    model = toy_model(beta=0.1, surprise_update="frozen", target_update_interval=2)
+@pytest.mark.parametrize("surprise_update", SURPRISE_UPDATES)
+def test_the_surprise_mixer_keeps_its_weights_and_is_its_own_target(surprise_update):
+    model = toy_model(beta=0.1, surprise_update=surprise_update, target_update_interval=2)
     initial = {k: v.clone() for k, v in model.policy.surprise_mixer.state_dict().items()}
     model.learn(200)
-    assert model._n_updates > 0 and model.policy.surprise_mixer_target is None
+    assert model._n_updates > 0
     for key, value in model.policy.surprise_mixer.state_dict().items():
         assert th.equal(value, initial[key]), key
     assert not any(p is q for p in model.policy.surprise_mixer.parameters() for q in model.policy.online_parameters)
-
-
-def test_energy_split_adds_up_and_the_lag_vanishes_when_targets_equal_online():
-    model = model_for("detached", 2)
-    policy = model.policy
-    batch = synthetic_batch(policy.obs_dim, policy.state_dim, policy.n_actions)
-    _, stats = model._loss(batch)
-    th.testing.assert_close(stats["energy_ratio"], stats["energy_lag"] + stats["energy_temporal"])
-    assert stats["energy_lag"].abs() > 1e-3
-    policy.surprise_mixer_target.load_state_dict(policy.surprise_mixer.state_dict())
-    _, stats = model._loss(batch)
-    assert stats["energy_lag"].abs().item() < 1e-12
+    assert not any(p is q for p in model.policy.surprise_mixer.parameters() for g in
+                   model.policy.optimizer.param_groups for q in g["params"])  # fmt: skip
 
 
 def test_surprise_to_reward_scale_is_logged():
     from stable_baselines3.common.logger import configure
 
-    model = toy_model(beta=0.1, surprise_update="detached")
+    model = toy_model(beta=0.1)
     model.set_logger(configure(None, []))
     model.learn(150)
     values = model.logger.name_to_value
     assert values["train/surprise_to_reward"] > 0
-    assert {"train/energy_lag", "train/energy_temporal", "train/energy_ratio"} <= set(values)
+    assert "train/energy_ratio" in values
     assert "train/reward_abs" not in values and "train/surprise_abs" in values

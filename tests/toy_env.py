@@ -26,6 +26,7 @@ class ToyEnv(ParallelEnv):
     :param nan_at: step at which agent 0's observation is NaN (``None``: never)
     :param empty_mask_at: step at which agent 0's action mask is all zeros (``None``: never)
     :param bad_reward_at: step at which the reward is infinite (``None``: never)
+    :param random_length: each episode's time limit is drawn from 2..max_steps at its reset
     """
 
     metadata = {"name": "toy_v0", "render_modes": []}
@@ -45,6 +46,7 @@ class ToyEnv(ParallelEnv):
         nan_at: int | None = None,
         empty_mask_at: int | None = None,
         bad_reward_at: int | None = None,
+        random_length: bool = False,
     ) -> None:
         self.possible_agents = [f"agent_{i}" for i in range(n_agents)]
         self.agents: list[str] = []
@@ -52,6 +54,7 @@ class ToyEnv(ParallelEnv):
         self.masks, self.dict_obs, self.with_state = masks, dict_obs, with_state
         self.leave_at, self.terminate_at, self.fail_at, self.nan_at = leave_at, terminate_at, fail_at, nan_at
         self.empty_mask_at, self.bad_reward_at = empty_mask_at, bad_reward_at
+        self.random_length, self.length = random_length, max_steps
         self.render_mode = None
         box = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         if dict_obs:
@@ -113,6 +116,7 @@ class ToyEnv(ParallelEnv):
             self.rng = np.random.default_rng(seed)
         self.t = 0
         self.target = int(self.rng.integers(self.n_actions))
+        self.length = int(self.rng.integers(2, self.max_steps + 1)) if self.random_length else self.max_steps
         self.agents = list(self.possible_agents)
         self.mask_log = []
         return self._observe()
@@ -132,7 +136,7 @@ class ToyEnv(ParallelEnv):
             reward = float("inf")
         acting = list(self.agents)
         term = self.terminate_at is not None and self.t >= self.terminate_at
-        trunc = self.t >= self.max_steps and not term
+        trunc = self.t >= self.length and not term
         terms = {a: term for a in acting}
         truncs = {a: trunc for a in acting}
         if self.leave_at is not None and self.t == self.leave_at and len(acting) > 1:

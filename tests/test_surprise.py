@@ -1,0 +1,112 @@
+"""The ``scaled`` reading of the surprise term: what each of its parts guarantees.
+
+The loss itself is checked against the independent reference in ``test_reference_loss.py``;
+these tests pin the properties a user relies on (beta sized in rewards, a bounded term,
+finiteness, statistics that travel with the checkpoint).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import toy_model
+from test_reference_loss import BETA, model_for, synthetic_batch
+from toy_env import ToyEnv
+
+from sb3_emix import EMIX
+from sb3_emix.policies import RunningMoments, SurpriseScale
+
+
+def scaled_term(batch) -> tuple[th.Tensor, th.Tensor]:
+    """E and the term of a fresh float64 ``scaled`` model (the same seed every call) on ``batch``."""
+    model = model_for("scaled", 2)
+    g = th.Generator().manual_seed(3)
+    b, t, n = batch.actions.shape
+    q = th.randn(b, t, n, generator=g, dtype=th.float64)
+    q_next = th.randn(b, t, n, generator=g, dtype=th.float64)
+    return model._surprise_term(batch, q, q_next)
+
+
+def batch_and_model():
+    model = model_for("scaled", 2)
+    return synthetic_batch(model.policy.obs_dim, model.policy.state_dim, model.policy.n_actions)
+
+
+def test_the_term_scales_with_the_reward():
+    batch = batch_and_model()
+    energy, term = scaled_term(batch)
+    energy_k, term_k = scaled_term(batch._replace(rewards=batch.rewards * 7.0))
+    th.testing.assert_close(energy_k, energy)
+    th.testing.assert_close(term_k, 7.0 * term)
+    assert term.abs().max() > 0
+
+
+def test_the_term_is_clipped_at_c_reward_rms():
+    batch = batch_and_model()
+    # One real step whose next row has nobody alive (lse' = 0): with V shifted by 1e3, its E is
+    # about -1e3 and far beyond c RMS of the batch's energies.
+    alive = batch.alive.clone()
+    alive[3] = True
+    batch = batch._replace(alive=alive)
+    model = model_for("scaled", 2)
+    with th.no_grad():
+        model.policy.surprise_mixer.main_net[2].bias.add_(1e3)
+    b, t, n = batch.actions.shape
+    q = th.randn(b, t, n, dtype=th.float64)
+    _, term = model._surprise_term(batch, q, q)
+    scale = model.policy.surprise_scale
+    bound = BETA * SurpriseScale.CLIP * scale.reward.rms()
+    real = batch.mask.bool()
+    assert (term[real].abs() <= bound * (1 + 1e-12)).all()
+    th.testing.assert_close(term[real].abs().max(), bound)  # the outlier sits at the bound
+
+
+def test_a_batch_with_zero_reward_and_zero_energy_stays_finite():
+    batch = batch_and_model()
+    nobody = th.zeros_like(batch.alive)
+    batch = batch._replace(rewards=th.zeros_like(batch.rewards), alive=nobody)
+    model = model_for("scaled", 2)
+    loss, stats = model._loss(batch)
+    assert th.isfinite(loss) and all(th.isfinite(v) for v in stats.values())
+
+
+def test_running_moments_weigh_the_first_batches_equally():
+    rng = np.random.default_rng(0)
+    moments = RunningMoments((3,), rate=0.01).double()
+    batches = [rng.normal(size=(8, 3)) * (i + 1) + i for i in range(5)]
+    for x in batches:
+        moments.update(th.as_tensor(x), th.ones(8, dtype=th.float64))
+    pooled = np.concatenate(batches)
+    np.testing.assert_allclose(moments.mean.numpy(), pooled.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(moments.var.numpy(), pooled.var(0), rtol=1e-12)
+    np.testing.assert_allclose(moments.rms().numpy(), np.sqrt((pooled**2).mean(0)), rtol=1e-12)
+    # Padding (weight 0) is left out, and an all-padding batch changes nothing.
+    before = moments.state_dict()
+    moments.update(th.full((4, 3), 1e6, dtype=th.float64), th.zeros(4, dtype=th.float64))
+    for key, value in moments.state_dict().items():
+        assert th.equal(value, before[key])
+
+
+def test_past_one_over_rate_updates_the_statistics_forget():
+    moments = RunningMoments(rate=0.5)
+    for value in (0.0, 0.0, 0.0, 8.0):
+        moments.update(th.tensor([value]), th.ones(1))
+    # Weights 1, 1/2, 1/2, 1/2: the last batch counts half.
+    assert moments.mean.item() == pytest.approx(4.0)
+
+
+def test_the_statistics_are_saved_and_a_loaded_model_continues_as_the_original(tmp_path):
+    model = toy_model(beta=0.1, surprise_update="scaled")
+    model.learn(150)
+    scale = model.policy.surprise_scale
+    assert scale.reward.count.item() == model._n_updates > 0
+    model.save(tmp_path / "m.zip")
+    loaded = EMIX.load(tmp_path / "m.zip", env=ToyEnv(), device="cpu")
+    for key, value in scale.state_dict().items():
+        assert th.equal(value, loaded.policy.surprise_scale.state_dict()[key]), key
+    batch = model.replay_buffer.sample(4)
+    model._gradient_steps([batch])
+    loaded._gradient_steps([batch])
+    for key, value in model.policy.state_dict().items():
+        assert th.equal(value, loaded.policy.state_dict()[key]), key
