@@ -2,9 +2,9 @@
 
     python tests/breaks.py            # every break; exit status 1 if one goes unnoticed
 
-Each break is a textual change to ``sb3_emix/emix.py`` in a copy of the repository (the
-working tree is never touched, so runs in progress are not disturbed). A break is *caught* when
-``tests/test_reference_loss.py`` or ``tests/test_algorithm.py`` fails against the broken copy.
+Each break is a textual change to ``sb3_emix/emix.py`` or ``sb3_emix/policies.py`` in a copy of
+the repository (the working tree is never touched, so runs in progress are not disturbed). A
+break is *caught* when one of :data:`TESTS` fails against the broken copy.
 """
 
 from __future__ import annotations
@@ -17,30 +17,52 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-TESTS = ["tests/test_reference_loss.py", "tests/test_algorithm.py"]
-# (name, the original text in sb3_emix/emix.py, its broken replacement)
+TESTS = [
+    "tests/test_reference_loss.py",
+    "tests/test_algorithm.py",
+    "tests/test_surprise.py",
+    "tests/test_invariants.py",
+    "tests/test_ownership.py",
+]
+LOSS, POLICIES = "sb3_emix/emix.py", "sb3_emix/policies.py"
+# (name, file, [(original text, its broken replacement), ...])
 BREAKS = [
-    ("min -> max over target mixers", ".min(0).values", ".max(0).values"),
-    ("sign of beta*lse' (detached)", "target = target + beta * lse_next", "target = target - beta * lse_next"),
-    ("sign of beta*lse' (frozen)", "beta * (lse_next - lse)", "beta * (-lse_next - lse)"),
-    ("beta*lse dropped from pred", "pred = pred + beta * lse", "pred = pred"),
-    ("gamma dropped", "batch.rewards + self.gamma * (1.0", "batch.rewards + (1.0"),
-    ("terminated ignored", "(1.0 - batch.terminated) * q_tot_next", "q_tot_next"),
-    ("s_t for s_t+1 in the target mixers",
-     "mixer_targets(q_next, batch.state[:, 1:])", "mixer_targets(q_next, batch.state[:, :t])"),
-    ("q for q_next in the target mixers", "mixer_targets(q_next,", "mixer_targets(q.detach(),"),
-    ("q for q_next in the surprise target",
-     "[:, 1:], q_next, sigma[:, 1:], alive[:, 1:])\n", "[:, 1:], q.detach(), sigma[:, 1:], alive[:, 1:])\n"),
-    ("padding mask dropped", "td = (pred - target) * mask", "td = pred - target"),
-    ("detach of q removed", "energy_pair(batch.state, sigma, alive, q.detach(), q_next)",
-     "energy_pair(batch.state, sigma, alive, q, q_next)"),
-    ("online surprise mixer for the target one",
-     "lse_next = policy.surprise_mixer_target(", "lse_next = policy.surprise_mixer("),
-    ("frozen energies with their gradient (no_grad removed)",
-     "with th.no_grad():\n                    lse, lse_next", "if True:\n                    lse, lse_next"),
-    ("q' for q in the frozen energies", "energy_pair(batch.state, sigma, alive, q, q_next)",
-     "energy_pair(batch.state, sigma, alive, q_next, q_next)"),
-    ("next action from step t, not t+1", "a_next = q_all[:, 1:]", "a_next = q_all[:, :t]"),
+    ("min -> max over target mixers", LOSS, [(".min(0).values", ".max(0).values")]),
+    ("sign of beta*E (frozen)", LOSS, [("return energy, self.beta * energy", "return energy, -self.beta * energy")]),
+    ("E = lse - lse' (sign of the energy)", LOSS, [("energy = lse_next - lse", "energy = lse - lse_next")]),
+    ("gamma dropped", LOSS, [("batch.rewards + self.gamma * (1.0", "batch.rewards + (1.0")]),
+    ("terminated ignored", LOSS, [("(1.0 - batch.terminated) * q_tot_next", "q_tot_next")]),
+    ("s_t for s_t+1 in the target mixers", LOSS,
+     [("mixer_targets(q_next, batch.state[:, 1:])", "mixer_targets(q_next, batch.state[:, :t])")]),
+    ("q for q_next in the target mixers", LOSS, [("mixer_targets(q_next,", "mixer_targets(q.detach(),")]),
+    ("q for q_next in the energies", LOSS,
+     [("energy_pair(state, sigma, alive, q, q_next)", "energy_pair(state, sigma, alive, q, q)")]),
+    ("padding mask dropped", LOSS, [("td = (q_tot - target) * mask", "td = q_tot - target")]),
+    ("next action from step t, not t+1", LOSS, [("a_next = q_all[:, 1:]", "a_next = q_all[:, :t]")]),
+    # The scaled reading.
+    ("rho_r dropped", POLICIES, [("return beta * self.reward.rms() * (energy", "return beta * (energy")]),
+    ("clip removed", POLICIES, [(".clamp(-self.CLIP, self.CLIP)", "")]),
+    ("energy RMS floor removed", POLICIES, [(".clamp(min=self.ENERGY_RMS_FLOOR)", "")]),
+    ("inputs not standardised", LOSS,
+     [("state, sigma = scale.state.standardise(state), scale.sigma.standardise(sigma)", "pass")]),
+    ("running statistics left out of the checkpoint", POLICIES,
+     [('th.zeros(shape))', 'th.zeros(shape), persistent=False)'),
+      ('th.ones(shape))', 'th.ones(shape), persistent=False)'),
+      ('th.zeros(()))', 'th.zeros(()), persistent=False)')]),
+    ("running statistics never forget (rate ignored)", POLICIES,
+     [("k = th.clamp(1.0 / self.count, min=self.rate)", "k = 1.0 / self.count")]),
+    ("surprise mixer handed to the optimizer", POLICIES,
+     [("for module in (self.agent, self.mixer) for p", "for module in (self.agent, self.mixer, self.surprise_mixer)"
+       " if module is not None for p")]),
+    # Outside the loss.
+    ("target agent copy in update_targets a no-op", POLICIES,
+     [("        self.agent_target.load_state_dict(self.agent.state_dict())\n        self.mixer_targets.copy_head_from(",
+       "        self.mixer_targets.copy_head_from(")]),
+    ("GRU state not reset at an episode end", LOSS,
+     [("hidden = hidden.masked_fill(done_rows[:, None, None], 0.0)", "hidden = hidden")]),
+    ("gradient clipping removed", LOSS,
+     [("clip_grad_norm_(self.policy.online_parameters, self.max_grad_norm)",
+       "clip_grad_norm_(self.policy.online_parameters, float('inf'))")]),
 ]  # fmt: skip
 
 
@@ -50,19 +72,22 @@ def main() -> int:
 
     :return: 0 when every break was caught, 1 otherwise
     """
-    source = (ROOT / "sb3_emix" / "emix.py").read_text()
     missed = []
     with tempfile.TemporaryDirectory() as scratch:
         copy = Path(scratch) / "repo"
         shutil.copytree(ROOT, copy, ignore=shutil.ignore_patterns(".git", ".venv", ".ci-venv*", "benchmarks", "runs"))
         env = {**os.environ, "PYTHONPATH": str(copy), "OMP_NUM_THREADS": "1"}
-        for name, original, broken in BREAKS:
-            count = source.count(original)
-            if count == 0:
-                print(f"NOT APPLIED  {name}: {original!r} is not in emix.py")
+        for name, path, edits in BREAKS:
+            source = (ROOT / path).read_text()
+            broken = source
+            absent = [original for original, _ in edits if original not in source]
+            if absent:
+                print(f"NOT APPLIED  {name}: {absent[0]!r} is not in {path}")
                 missed.append(name)
                 continue
-            (copy / "sb3_emix" / "emix.py").write_text(source.replace(original, broken))
+            for original, replacement in edits:
+                broken = broken.replace(original, replacement)
+            (copy / path).write_text(broken)
             result = subprocess.run(
                 [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *TESTS],
                 cwd=copy,
@@ -70,12 +95,12 @@ def main() -> int:
                 capture_output=True,
                 text=True,
             )
+            (copy / path).write_text(source)
             caught = result.returncode != 0
             summary = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else result.stderr[-200:]
-            print(f"{'caught' if caught else 'MISSED':<12} {name} ({count}x): {summary}", flush=True)
+            print(f"{'caught' if caught else 'MISSED':<12} {name}: {summary}", flush=True)
             if not caught:
                 missed.append(name)
-        (copy / "sb3_emix" / "emix.py").write_text(source)
     print(f"{len(BREAKS) - len(missed)} of {len(BREAKS)} breaks caught")
     return 1 if missed else 0
 
