@@ -32,6 +32,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
+import sb3_emix.loss
 from sb3_emix import EMIX, make_team_vec_env
 from sb3_emix.buffers import EpisodeAccumulator
 from sb3_emix.presets import METHODS, make_env
@@ -157,7 +158,7 @@ def start_learner(model: EMIX) -> float:
     """
     start = time.perf_counter()
     model._train_in_background(1, model.batch_size)
-    model._finish_learning()
+    model._sync_learner()
     return time.perf_counter() - start
 
 
@@ -262,10 +263,10 @@ def shim_training(timer: PartTimer, model: EMIX) -> None:
     timer.wrap(model, "_obs_tensors", "acting")
     timer.wrap(model.policy, "act", "acting")
     timer.wrap(model, "_on_step", "acting")  # the epsilon schedule (its logger.record goes to logging)
-    timer.wrap(EpisodeAccumulator, "add", "storing")  # learn() builds the accumulator
+    timer.wrap(EpisodeAccumulator, "add", "storing")  # the buffer builds its accumulator
     timer.wrap(model.replay_buffer, "add_episode", "storing")
     timer.wrap(model.replay_buffer, "sample", "sampling")  # indexing, padding, collating to tensors
-    timer.wrap(model, "_loss", "forward")
+    timer.wrap(sb3_emix.loss, "emix_loss", "forward")  # looked up in sb3_emix.loss at each gradient step
     timer.wrap(th.Tensor, "backward", "backward")
     timer.wrap(model.policy.optimizer, "zero_grad", "optimizer")
     timer.wrap(th.nn.utils, "clip_grad_norm_", "optimizer")  # looked up on th.nn.utils at each call

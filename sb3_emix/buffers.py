@@ -118,13 +118,19 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.specs = _field_specs(observation_space, int(action_space.nvec[0]))
         self.storage: dict[str, np.ndarray] = {}
         self.lengths = np.zeros(0, dtype=np.int32)
+        # Each env copy's episode in progress (as SB3's HER buffer keeps them), made at the first add.
+        self._in_progress: EpisodeAccumulator | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Episodes in progress belong to the env's current episodes, which a load does not restore.
+        return {**self.__dict__, "_in_progress": None}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # Buffers pickled by sb3_emix 0.1 stored the action masks under "avail".
         for table in (state.get("storage", {}), state.get("specs", {})):
             if "avail" in table:
                 table["action_mask"] = table.pop("avail")
-        self.__dict__.update(state)
+        self.__dict__.update({"_in_progress": None, **state})
 
     @property
     def max_steps(self) -> int:
@@ -158,9 +164,50 @@ class EpisodeReplayBuffer(ReplayBuffer):
         lengths[:old_n] = self.lengths
         self.lengths = lengths
 
-    def add(self, *args: Any, **kwargs: Any) -> None:
-        """Single transitions cannot be stored: use :meth:`add_episode`."""
-        raise TypeError("EpisodeReplayBuffer stores whole episodes: call add_episode(episode).")
+    def add(
+        self,
+        obs: dict[str, np.ndarray],
+        next_obs: dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: Sequence[TeamInfo],
+    ) -> None:
+        """
+        Record one joint step of every env copy (SB3's ``ReplayBuffer.add``). Each copy's step
+        joins its episode in progress; an episode is stored when it ends, whole, so a half
+        episode never reaches the samples.
+
+        :param obs: the team observations the actions were taken on ([n_envs, ...] per key)
+        :param next_obs: the observations after the step (unused: the next step's ``obs``, or
+            ``infos[i]["terminal_observation"]`` at an episode end, is what the episode records)
+        :param action: [n_envs, N] actions taken
+        :param reward: [n_envs] team rewards
+        :param done: [n_envs] episode ends
+        :param infos: the team VecEnv's infos (``terminal_observation`` and ``terminated`` on a done)
+        """
+        if self._in_progress is None:
+            self._in_progress = EpisodeAccumulator(len(reward), self.observation_space, int(self.action_space.nvec[0]))
+        for episode in self._in_progress.add(obs, action, reward, done, infos):
+            self.add_episode(episode)
+
+    def continue_unfinished(self, other: EpisodeReplayBuffer) -> None:
+        """
+        Take over the episodes in progress of ``other``, the buffer this one replaces.
+
+        :param other: the buffer replaced
+        """
+        self._in_progress = other._in_progress
+
+    def drop_unfinished(self) -> int:
+        """
+        Forget the episodes in progress (their env was reset, or a step failed).
+
+        :return: the steps they held, summed over the env copies
+        """
+        steps = 0 if self._in_progress is None else int(self._in_progress.t.sum())
+        self._in_progress = None
+        return steps
 
     def add_episode(self, episode: dict[str, np.ndarray]) -> None:
         """

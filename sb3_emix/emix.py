@@ -2,53 +2,41 @@
 
 from __future__ import annotations
 
-import copy
 import io
 import math
 import pathlib
 import warnings
 from collections.abc import Iterable
-from typing import Any, ClassVar, NamedTuple, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from pettingzoo.utils.env import ParallelEnv
-from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_emix.buffers import EpisodeAccumulator, EpisodeBatch, EpisodeReplayBuffer
-from sb3_emix.learner import LearnerError, LearnerProcess
-from sb3_emix.policies import LOADABLE_AS, REMOVED_SURPRISE_UPDATES, EMIXPolicy, RNNAgent, removed_reading_message
+from sb3_emix.buffers import EpisodeBatch, EpisodeReplayBuffer
+from sb3_emix.learner import OverlapLearning
+from sb3_emix.loss import LossSettings, emix_loss, gradient_steps
+from sb3_emix.policies import EMIXPolicy, RNNAgent
+from sb3_emix.save_util import (
+    check_structure_unchanged,
+    load_retired_reading_as,
+    other_env_error,
+    read_saved_data,
+    saved_team_settings,
+    without_retired_state,
+)
 from sb3_emix.utils import atomic_save, deferred_interrupt
-from sb3_emix.vec_env import make_team_vec_env, team_env_settings
+from sb3_emix.vec_env import as_team_vec_env, check_team_observation, team_env_settings
 
 SelfEMIX = TypeVar("SelfEMIX", bound="EMIX")
 
 
-class RolloutState(NamedTuple):
-    """
-    The env's episodes in progress, carried from one ``collect_rollouts`` to the next (the
-    recurrent state of sb3-contrib's ``RNNStates``, plus the half-collected episodes).
-
-    :param episodes: the transitions of every env copy's current episode
-    :param hidden: [n_envs, N, H] GRU state of each agent
-    :param prev_actions: [n_envs, N] previous actions (-1 at an episode start)
-    """
-
-    episodes: EpisodeAccumulator
-    hidden: th.Tensor
-    prev_actions: th.Tensor
-
-
-TEAM_OBS_KEYS = {"obs", "action_mask", "alive"}
-# Agent-steps (episodes x (T+1) x N) per backward pass: bounds the learner's activation memory.
-MAX_ROWS_PER_CHUNK = 8192
 # Episodes between log dumps: 16 tables in 100k steps of 25-step episodes (SB3's 4 printed 1,000).
 DEFAULT_LOG_INTERVAL = 250
 
@@ -164,19 +152,8 @@ class EMIX(OffPolicyAlgorithm):
                 f"batch_size={batch_size} episodes is more than the replay buffer holds (buffer_size={buffer_size} "
                 "episodes), so no gradient step could ever be taken: lower batch_size or raise buffer_size."
             )
-        if env is not None and not isinstance(env, VecEnv):
-            env = make_team_vec_env(env, n_envs, num_cpus, bool(black_death), reward_aggregation or "sum")
-        elif env is not None:
-            check_team_vec_env(env)
-            given = {"black_death": black_death, "reward_aggregation": reward_aggregation}
-            # The team VecEnv owns these; with one given, the arguments only build a ParallelEnv's.
-            own = team_env_settings(env)
-            differing = {k: v for k, v in given.items() if v is not None and v != own[k]}
-            if differing:
-                raise ValueError(
-                    f"{differing} differ from the team VecEnv's own settings {own}: they are "
-                    "env settings. Pass them to make_team_vec_env, or pass EMIX the ParallelEnv itself."
-                )
+        if env is not None:
+            env = as_team_vec_env(env, n_envs, num_cpus, black_death, reward_aggregation)
         if beta < 0:
             raise ValueError(f"beta must be >= 0, got {beta}")
         if gradient_steps < 0:
@@ -229,11 +206,11 @@ class EMIX(OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        self._rollout: RolloutState | None = None
-        self._learner: LearnerProcess | None = None
-        self._actor: RNNAgent | None = None  # the acting copy of the agent under overlap_learning
-        # Whether the optimizer's state is the learner process's (newer than policy.optimizer's).
-        self._optimizer_in_learner = False
+        # The GRU state and previous actions of every env copy's episode in progress, beside
+        # _last_obs (as RecurrentPPO keeps _last_lstm_states); None: the env must be reset.
+        self._last_rnn_states: tuple[th.Tensor, th.Tensor] | None = None
+        # The learner process and the acting copy of the agent, once learn() ran with overlap_learning.
+        self._overlap: OverlapLearning | None = None
 
     @property
     def n_target_mixers(self) -> int:
@@ -258,9 +235,8 @@ class EMIX(OffPolicyAlgorithm):
         :param env: the new env
         :param force_reset: reset it before the next ``learn``
         """
-        if not isinstance(env, VecEnv):
-            env = make_team_vec_env(env, **self._team_env_settings)
-        check_team_vec_env(env)
+        # A team VecEnv brings its own settings; a ParallelEnv gets the current ones.
+        env = as_team_vec_env(env, **({} if isinstance(env, VecEnv) else self._team_env_settings))
         super().set_env(env, force_reset)
         self._team_env_settings = team_env_settings(env)
 
@@ -275,93 +251,23 @@ class EMIX(OffPolicyAlgorithm):
         """Target updates count collected episodes (``target_update_interval``)."""
         if self._episode_num % self.target_update_interval == 0:
             # The targets copy the online weights as they are after the last round of steps.
-            self._finish_learning()
+            self._sync_learner()
             self.policy.update_targets(self._n_target_updates % self.n_target_mixers)
             self._n_target_updates += 1
 
+    def _loss_settings(self) -> LossSettings:
+        """The settings a gradient step reads, as they are now."""
+        return LossSettings(self.gamma, self.beta, self.max_grad_norm)
+
     def _loss(self, batch: EpisodeBatch, n_real: th.Tensor | None = None) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """
-        The EMIX loss of ``docs/algorithm.md``, term by term.
+        The EMIX loss of ``docs/algorithm.md`` (:func:`~sb3_emix.loss.emix_loss`) with this model's settings.
 
         :param batch: sampled episodes
         :param n_real: real transitions of the whole batch when ``batch`` is one chunk of it
-            (sums over chunks then add up to the whole batch's loss); default: this batch's
         :return: the loss and detached statistics for the logger
         """
-        policy = self.policy
-        n_real = batch.mask.sum() if n_real is None else n_real
-        t = batch.rewards.shape[1]
-        mask = batch.mask  # [B, T]
-        no_action = th.full_like(batch.actions[:, :1], -1)
-        prev_actions = th.cat([no_action, batch.actions], dim=1)  # [B, T+1, N]
-        q_all, _ = policy.agent(batch.obs, prev_actions)  # [B, T+1, N, A]
-        q = q_all[:, :t].gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)  # [B, T, N]
-        q_tot = policy.mixer(q, batch.state[:, :t]).squeeze(0)  # [B, T]
-        with th.no_grad():
-            target_q_all, _ = policy.agent_target(batch.obs, prev_actions)  # [B, T+1, N, A]
-            # Double Q: the online agent picks the next action among the available ones.
-            next_action_mask = batch.action_mask[:, 1:]
-            a_next = q_all[:, 1:].detach().masked_fill(~next_action_mask, -th.inf).argmax(-1, keepdim=True)
-            q_next = target_q_all[:, 1:].gather(-1, a_next).squeeze(-1)  # [B, T, N]
-            # Maxmin: the smallest of the m target mixers (the m latest mixer snapshots).
-            q_tot_next = policy.mixer_targets(q_next, batch.state[:, 1:]).min(0).values  # [B, T]
-            # Only a true terminal stops bootstrapping; a time limit (truncation) bootstraps.
-            target = batch.rewards + self.gamma * (1.0 - batch.terminated) * q_tot_next  # [B, T]
-
-        stats: dict[str, th.Tensor] = {}
-        if policy.use_surprise:
-            with th.no_grad():
-                # Algorithm 1: only theta is updated; E is a stop-gradient term of the target, and
-                # the surprise mixer, never trained, is its own target.
-                energy, term = self._surprise_term(batch, q, q_next)  # [B, T]
-            target = target + term
-            stats.update(
-                energy_ratio=(energy * mask).sum() / n_real,
-                surprise_abs=(term.abs() * mask).sum() / n_real,
-                reward_abs=(batch.rewards.abs() * mask).sum() / n_real,
-            )
-
-        td = (q_tot - target) * mask
-        loss = (td**2).sum() / n_real
-        stats.update(
-            loss=loss.detach(),
-            td_error_abs=td.detach().abs().sum() / n_real,
-            q_taken_mean=(q_tot.detach() * mask).sum() / n_real,
-            target_mean=(target * mask).sum() / n_real,
-        )
-        return loss, stats
-
-    def _surprise_term(self, batch: EpisodeBatch, q: th.Tensor, q_next: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """
-        The energy E = lse' - lse of the fixed surprise mixer and the term the TD target adds.
-
-        ``frozen``: ``beta * E`` on the raw inputs. ``scaled``: the inputs standardised by running
-        statistics and ``beta * rho_r * clip(E / rho_E, -c, c)``; this batch updates the
-        statistics first (:class:`~sb3_emix.policies.SurpriseScale`).
-
-        :param batch: sampled episodes
-        :param q: [B, T, N] Q-values of the actions taken
-        :param q_next: [B, T, N] target Q-values of the next actions
-        :return: E and the term, each [B, T]
-        """
-        policy, t, alive = self.policy, batch.rewards.shape[1], batch.alive
-        sigma = batch.obs.std(-1, correction=0)  # [B, T+1, N] within each agent's observation
-        state = batch.state
-        scale = policy.surprise_scale
-        if scale is not None:
-            agent_steps = batch.mask.unsqueeze(-1) * alive[:, :t]  # [B, T, N] alive agents of real steps
-            scale.reward.update(batch.rewards, batch.mask)
-            scale.state.update(state[:, :t], batch.mask)
-            scale.q.update(q, agent_steps)
-            scale.sigma.update(sigma[:, :t], agent_steps)
-            state, sigma = scale.state.standardise(state), scale.sigma.standardise(sigma)
-            q, q_next = scale.q.standardise(q), scale.q.standardise(q_next)
-        lse, lse_next = policy.surprise_mixer.energy_pair(state, sigma, alive, q, q_next)
-        energy = lse_next - lse
-        if scale is None:
-            return energy, self.beta * energy
-        scale.energy.update(energy, batch.mask)
-        return energy, scale.term(energy, self.beta)
+        return emix_loss(self.policy, batch, self._loss_settings(), n_real)
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """
@@ -370,7 +276,7 @@ class EMIX(OffPolicyAlgorithm):
         :param gradient_steps: number of gradient steps
         :param batch_size: episodes per batch
         """
-        self._finish_learning(take_optimizer=True)
+        self._sync_learner(take_optimizer=True)
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         batches = (self.replay_buffer.sample(batch_size) for _ in range(gradient_steps))
@@ -379,93 +285,53 @@ class EMIX(OffPolicyAlgorithm):
     def _train_in_background(self, gradient_steps: int, batch_size: int) -> None:
         """
         :meth:`train` in the learner process (``overlap_learning``): the batches are drawn now,
-        in order, and the acting copy of the agent takes the weights as they are now, so the run
-        does not depend on how the processes are scheduled.
+        in order, and the acting copy of the agent takes the weights as they are now.
 
         :param gradient_steps: number of gradient steps
         :param batch_size: episodes per batch
         """
-        self._finish_learning()
-        if self._learner is not None and not self._learner.alive:
-            # Died between rounds: only an error if it held the newest optimizer state.
-            error, lost = self._learner.died(), self._optimizer_in_learner
-            self._learner, self._optimizer_in_learner = None, False
-            if lost:
-                raise error
+        self._sync_learner()
+        if self._overlap is None:
+            self._overlap = OverlapLearning(self.policy)
+        self._overlap.drop_dead_process()
         self._update_learning_rate(self.policy.optimizer)
         batches = [self.replay_buffer.sample(batch_size) for _ in range(gradient_steps)]
-        self._acting_agent().load_state_dict(self.policy.agent.state_dict())
-        if self._learner is None:
-            self._learner = LearnerProcess(self)
-        # The optimizer's state lives in one place at a time: handed over here, taken back by
-        # _finish_learning(take_optimizer=True) before the main process reads or changes it.
-        state = None if self._optimizer_in_learner else self.policy.optimizer.state_dict()
-        self._learner.start(self, batches, state)
-        self._optimizer_in_learner = True
+        self._overlap.start_round(batches, self._loss_settings(), self._n_updates)
 
-    def _finish_learning(self, take_optimizer: bool = False) -> None:
+    def _sync_learner(self, take_optimizer: bool = False) -> None:
         """
         Wait for the gradient steps running in the learner process, if any, and log them.
 
         :param take_optimizer: also bring the optimizer's state back from the learner process
             (for saving, loading or training here)
         """
-        learner = self._learner
-        if learner is None:
+        if self._overlap is None:
             return
-        try:
-            logs, n_done, error = learner.join()
-            take = take_optimizer and self._optimizer_in_learner and error is None
-            state = learner.optimizer_state() if take else None
-        except LearnerError:
-            # It died: its optimizer state went with it, and the next round starts a new one.
-            self._learner, self._optimizer_in_learner = None, False
-            raise
-        self._n_updates += n_done
-        if error is not None:
-            raise error
-        self._record_train_logs(logs)
-        if state is not None:
-            self.policy.optimizer.load_state_dict(state)
-            self._optimizer_in_learner = False
+        result = self._overlap.wait(take_optimizer)
+        self._n_updates += result.n_done
+        if result.error is not None:
+            raise result.error
+        self._record_train_logs(result.logs)
 
     def _acting_agent(self) -> RNNAgent:
-        """The agent that acts in ``learn()``: the policy's, or its copy under ``overlap_learning``."""
+        """The agent that acts in ``learn()``: the policy's, or its lagged copy under ``overlap_learning``."""
         if not self.overlap_learning:
             return self.policy.agent
-        if self._actor is None:
-            self._actor = copy.deepcopy(self.policy.agent).requires_grad_(False).eval()
-        return self._actor
+        if self._overlap is None:
+            self._overlap = OverlapLearning(self.policy)
+        return self._overlap.actor
 
     def _gradient_steps(self, batches: Iterable[EpisodeBatch]) -> list[dict[str, float]]:
         """
-        One gradient step per batch.
+        One gradient step per batch (:func:`~sb3_emix.loss.gradient_steps`), counted in ``_n_updates``.
 
         :param batches: sampled episodes
         :return: each step's statistics
         """
-        logs: list[dict[str, float]] = []
-        for batch in batches:
-            self.policy.optimizer.zero_grad(set_to_none=True)
-            n_real = batch.mask.sum()
-            totals: dict[str, th.Tensor] = {}
-            # Long episodes (RWARE: 500 steps) go through in chunks of whole episodes, each loss
-            # divided by the whole batch's n_real: the gradients add up to the whole batch's, and
-            # activation memory stays bounded.
-            for chunk in batch.chunks(MAX_ROWS_PER_CHUNK):
-                loss, stats = self._loss(chunk, n_real)
-                loss.backward()
-                for key, value in stats.items():
-                    totals[key] = totals.get(key, 0.0) + value
-            values = batch_statistics(totals)
-            grad_norm = th.nn.utils.clip_grad_norm_(self.policy.online_parameters, self.max_grad_norm)
-            raise_if_non_finite(values, grad_norm, self._n_updates)
-            # The step and its counter change together or not at all, even on Ctrl-C.
-            with deferred_interrupt():
-                self.policy.optimizer.step()
-                self._n_updates += 1
-            logs.append({**values, "grad_norm": float(grad_norm)})
-        return logs
+        return gradient_steps(self.policy, batches, self._loss_settings(), self._n_updates, self._count_update)
+
+    def _count_update(self) -> None:
+        self._n_updates += 1
 
     def _record_train_logs(self, logs: list[dict[str, float]]) -> None:
         """
@@ -489,7 +355,7 @@ class EMIX(OffPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
-        if self._rollout is None:
+        if self._last_rnn_states is None:
             # No record of the episodes in progress: have SB3 reset the env so they start afresh.
             self._last_obs = None
         resets = reset_num_timesteps or self._last_obs is None  # SB3 resets the env in these cases
@@ -497,11 +363,8 @@ class EMIX(OffPolicyAlgorithm):
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
         if resets:
-            n_envs = self.env.num_envs
-            hidden, prev = self.policy.initial_state(n_envs)
-            self._rollout = RolloutState(
-                EpisodeAccumulator(n_envs, self.observation_space, self.policy.n_actions), hidden, prev
-            )
+            self._last_rnn_states = self.policy.initial_state(self.env.num_envs)
+            self.replay_buffer.drop_unfinished()  # num_timesteps restarts or never counted them
         return total_timesteps, callback
 
     def _obs_tensors(self, obs: dict[str, np.ndarray]) -> tuple[th.Tensor, th.Tensor]:
@@ -513,7 +376,7 @@ class EMIX(OffPolicyAlgorithm):
         env: VecEnv,
         callback: BaseCallback,
         train_freq: TrainFreq,
-        replay_buffer: ReplayBuffer,
+        replay_buffer: EpisodeReplayBuffer,
         action_noise: None = None,
         learning_starts: int = 0,
         log_interval: int | None = None,
@@ -531,29 +394,11 @@ class EMIX(OffPolicyAlgorithm):
         :return: steps and episodes collected, and whether to go on
         """
         self.policy.set_training_mode(False)
-        try:
-            return self._collect(env, callback, train_freq, replay_buffer, log_interval)
-        except BaseException:
-            # The env's episodes in progress are unknown now (it raised or was interrupted
-            # mid-step): the next learn() resets it and drops the half episodes, which never
-            # reached the replay buffer (_collect has taken their steps off num_timesteps).
-            self._last_obs = None
-            self._rollout = None
-            raise
-
-    def _collect(
-        self,
-        env: VecEnv,
-        callback: BaseCallback,
-        train_freq: TrainFreq,
-        replay_buffer: EpisodeReplayBuffer,
-        log_interval: int | None,
-    ) -> RolloutReturn:
-        accumulator, hidden, prev = self._rollout
+        hidden, prev = self._last_rnn_states
         agent = self._acting_agent()
         n_steps = n_episodes = 0
-        # Steps counted in num_timesteps but not yet recorded in the accumulator (this step's,
-        # between the count and the record).
+        # Steps counted in num_timesteps but not yet in the buffer's episodes in progress (this
+        # step's, between the count and the record).
         pending = 0
         try:
             callback.on_rollout_start()
@@ -572,18 +417,14 @@ class EMIX(OffPolicyAlgorithm):
                 keep_going = bool(callback.on_step())
                 self._update_info_buffer(infos, dones)
                 with deferred_interrupt():
-                    for episode in accumulator.add(self._last_obs, actions, rewards, dones, infos):
-                        replay_buffer.add_episode(episode)
+                    replay_buffer.add(self._last_obs, new_obs, actions, rewards, dones, infos)
                     pending = 0
                     prev = actions_th
                     if dones.any():
-                        # A new episode starts with a zero hidden state and no previous action.
-                        done_rows = th.as_tensor(dones, device=self.device)
-                        hidden = hidden.masked_fill(done_rows[:, None, None], 0.0)
-                        prev = prev.masked_fill(done_rows[:, None], -1)
+                        hidden, prev = self.policy.reset_states(hidden, prev, dones)
                     self._last_obs = new_obs
                     self._last_episode_starts = dones
-                    self._rollout = RolloutState(accumulator, hidden, prev)
+                    self._last_rnn_states = (hidden, prev)
                     self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
                     self._on_step()
                     for _ in range(int(dones.sum())):
@@ -596,9 +437,13 @@ class EMIX(OffPolicyAlgorithm):
                     return RolloutReturn(n_steps * env.num_envs, n_episodes, continue_training=False)
             callback.on_rollout_end()
         except BaseException:
-            # The episodes in progress are dropped (collect_rollouts): so are their steps, so that
-            # num_timesteps counts only steps of episodes that reached the buffer or go on.
-            self.num_timesteps -= int(accumulator.t.sum()) + pending
+            # The env's episodes in progress are unknown now (it raised or was interrupted
+            # mid-step): the next learn() resets it, and the half episodes, which never reached
+            # the samples, are dropped with their steps, so that num_timesteps counts only steps
+            # of episodes that reached the buffer or go on.
+            self.num_timesteps -= replay_buffer.drop_unfinished() + pending
+            self._last_obs = None
+            self._last_rnn_states = None
             raise
         return RolloutReturn(n_steps * env.num_envs, n_episodes, continue_training=True)
 
@@ -620,26 +465,9 @@ class EMIX(OffPolicyAlgorithm):
         :return: actions ([n_envs, N], or [N] for one env's observation) and the next state
         """
         check_team_observation(observation)
-        self._finish_learning()  # act with whole gradient steps only
-        vectorized = np.asarray(observation["obs"]).ndim == 3
-        if not vectorized:
-            observation = {k: np.asarray(v)[None] for k, v in observation.items()}
-        obs, action_mask = self._obs_tensors(observation)
-        n = obs.shape[0]
-        if state is None:
-            hidden, prev = self.policy.initial_state(n)
-        else:
-            hidden = th.as_tensor(np.asarray(state[0]), device=self.device, dtype=th.float32)
-            prev = th.as_tensor(np.asarray(state[1]), device=self.device, dtype=th.long)
-        if episode_start is not None:
-            starts = th.as_tensor(np.asarray(episode_start, dtype=bool).reshape(n), device=self.device)
-            hidden = hidden.masked_fill(starts[:, None, None], 0.0)
-            prev = prev.masked_fill(starts[:, None], -1)
+        self._sync_learner()  # act with whole gradient steps only
         epsilon = 0.0 if deterministic else self.exploration_rate
-        actions_th, hidden = self.policy.act(obs.float(), action_mask, hidden, prev, epsilon)
-        actions = actions_th.cpu().numpy()
-        next_state = (hidden.cpu().numpy(), actions)
-        return (actions if vectorized else actions[0]), next_state
+        return self.policy.predict(observation, state, episode_start, deterministic, epsilon=epsilon)
 
     def learn(
         self: SelfEMIX,
@@ -697,7 +525,7 @@ class EMIX(OffPolicyAlgorithm):
                         train(steps, self.batch_size)
         finally:
             # learn() returns (or raises) with every gradient step it started finished.
-            self._finish_learning(take_optimizer=True)
+            self._sync_learner(take_optimizer=True)
         callback.on_training_end()
         if not warned and self._n_updates == updates_before and self.num_timesteps >= total_timesteps:
             first = max(self.batch_size, self.learning_starts)
@@ -757,13 +585,11 @@ class EMIX(OffPolicyAlgorithm):
         # takes the optimizer's state back from the learner first).
         return [
             *super()._excluded_save_params(),
-            "_rollout",
+            "_last_rnn_states",
             "_last_obs",
             "_last_episode_starts",
             "_last_original_obs",
-            "_learner",
-            "_actor",
-            "_optimizer_in_learner",
+            "_overlap",
         ]
 
     def get_parameters(self) -> dict[str, dict]:
@@ -772,7 +598,7 @@ class EMIX(OffPolicyAlgorithm):
 
         :return: a dict of state dicts, by object name
         """
-        self._finish_learning(take_optimizer=True)
+        self._sync_learner(take_optimizer=True)
         return super().get_parameters()
 
     def set_parameters(
@@ -788,17 +614,24 @@ class EMIX(OffPolicyAlgorithm):
         :param exact_match: every parameter must be given
         :param device: where to put them
         """
-        self._finish_learning(take_optimizer=True)
-        if isinstance(load_path_or_dict, dict):
-            policy_state = load_path_or_dict.get("policy", {})
-            retired = [key for key in policy_state if key.startswith("surprise_mixer_target.")]
-            if retired:
-                # A checkpoint of the retired `detached` reading, loaded as `frozen` (EMIX.load says
-                # how): its target surprise mixer goes, and so does its optimizer state, whose
-                # parameter groups held the surprise mixer too.
-                load_path_or_dict = {"policy": {k: v for k, v in policy_state.items() if k not in retired}}
-                exact_match = False
+        self._sync_learner(take_optimizer=True)
+        retired = without_retired_state(load_path_or_dict) if isinstance(load_path_or_dict, dict) else None
+        if retired is not None:  # a checkpoint of a retired reading, loaded as EMIX.load says
+            load_path_or_dict, exact_match = retired, False
         super().set_parameters(load_path_or_dict, exact_match, device)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        Load a replay buffer saved with :meth:`save_replay_buffer` (SB3's); the env's episodes in
+        progress, which a saved buffer does not hold, go on into the loaded one.
+
+        :param path: the pickle file
+        :param truncate_last_traj: unused (SB3's HER option)
+        """
+        current = self.replay_buffer
+        super().load_replay_buffer(path, truncate_last_traj)
+        if current is not None:
+            self.replay_buffer.continue_unfinished(current)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -817,7 +650,7 @@ class EMIX(OffPolicyAlgorithm):
         :param exclude: attributes not to save, in addition to the defaults
         :param include: attributes to save even if excluded by default
         """
-        self._finish_learning(take_optimizer=True)
+        self._sync_learner(take_optimizer=True)
         if isinstance(path, io.BufferedIOBase):
             super().save(path, exclude, include)
         else:
@@ -863,40 +696,14 @@ class EMIX(OffPolicyAlgorithm):
         :param kwargs: attributes to set on the loaded model
         :return: the model
         """
-        try:
-            data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=custom_objects)
-            if data is None or "policy_class" not in data or "observation_space" not in data:
-                raise KeyError("the saved model description is missing")
-        except FileNotFoundError as error:
-            if isinstance(path, io.BufferedIOBase):
-                raise
-            # SB3 retries with ".zip" appended and would report "model.zip.zip": name the path given.
-            tried = "" if str(path).endswith(".zip") else f" (nor {path}.zip)"
-            raise FileNotFoundError(error.errno, f"No model file{tried}", str(path)) from None
-        except Exception as error:
-            raise ValueError(
-                f"Could not read the checkpoint {path}: the file is corrupted or truncated "
-                f"({type(error).__name__}: {error}). Use another checkpoint; the file was not changed."
-            ) from error
-        saved_reading = (data.get("policy_kwargs") or {}).get("surprise_update")
-        if saved_reading in REMOVED_SURPRISE_UPDATES:
-            load_as = LOADABLE_AS.get(saved_reading)
-            if load_as is None or kwargs.get("surprise_update") != load_as:
-                message = removed_reading_message(saved_reading, loading=True)
-                raise ValueError(f"{path}: {message} The file was not changed.")
-            # Built as the reading it is loaded as; set_parameters drops the retired reading's extra state.
-            kwargs.pop("surprise_update")
-            custom_objects = {
-                **(custom_objects or {}),
-                "policy_kwargs": {**data["policy_kwargs"], "surprise_update": load_as},
-            }
+        data = read_saved_data(path, custom_objects)
+        custom_objects = load_retired_reading_as(data, kwargs, custom_objects, path)
         check_structure_unchanged(data, kwargs, path)
         # Env settings, not the model's: they shape the team env only.
-        team = {**legacy_team_settings(data), **data.get("_team_env_settings", {})}
-        team.update({k: kwargs.pop(k) for k in ("black_death", "reward_aggregation") if k in kwargs})
+        team = saved_team_settings(data, kwargs)
         n_envs, num_cpus = kwargs.pop("n_envs", data.get("n_envs", 1)), kwargs.pop("num_cpus", 0)
         if env is not None and not isinstance(env, VecEnv):
-            env = make_team_vec_env(env, n_envs, num_cpus, **team)
+            env = as_team_vec_env(env, n_envs, num_cpus, **team)
         if isinstance(path, io.BufferedIOBase):
             path.seek(0)
         try:
@@ -904,132 +711,4 @@ class EMIX(OffPolicyAlgorithm):
         except ValueError as error:
             if "spaces do not match" not in str(error):
                 raise
-            saved = data["observation_space"]
-            raise ValueError(
-                f"The checkpoint {path} was trained on a different env than the one given. Saved: "
-                f"{describe_team_space(saved, data['action_space'])}; given: "
-                f"{describe_team_space(env.observation_space, env.action_space)}. Load it with the env it "
-                "was trained on (same agents, observation and action sizes), or without an env to predict."
-            ) from error
-
-
-def batch_statistics(totals: dict[str, th.Tensor]) -> dict[str, float]:
-    """
-    The logged statistics of one gradient step, from the sums over its chunks.
-
-    :param totals: each statistic of :meth:`EMIX._loss`, summed over the batch's chunks
-    :return: floats, with ``surprise_to_reward`` (``mean|beta * E| / mean|r|``, NaN without
-        reward) in place of ``reward_abs``
-    """
-    values = dict(zip(totals, th.stack(list(totals.values())).tolist()))
-    if "reward_abs" in values:
-        reward_abs = values.pop("reward_abs")
-        values["surprise_to_reward"] = values["surprise_abs"] / reward_abs if reward_abs > 0 else math.nan
-    return values
-
-
-def raise_if_non_finite(values: dict[str, float], grad_norm: th.Tensor, n_updates: int) -> None:
-    """
-    Refuse a gradient step whose loss or gradient norm is not finite, naming the term (before the
-    optimizer step, so the model is left unchanged).
-
-    :param values: the step's statistics (:func:`batch_statistics`)
-    :param grad_norm: the global gradient norm before clipping
-    :param n_updates: gradient steps taken so far, for the message
-    """
-    if not math.isfinite(values["loss"]):
-        td_broken = not math.isfinite(values["q_taken_mean"])
-        term = "energy" if not td_broken and not math.isfinite(values.get("energy_ratio", 0.0)) else "TD"
-        raise FloatingPointError(
-            f"EMIX's loss became non-finite at update {n_updates} (the {term} term). The model was not changed "
-            "by this step. Lower the learning rate, scale the rewards, or lower beta."
-        )
-    if not th.isfinite(grad_norm):
-        raise FloatingPointError(
-            f"EMIX's gradient became non-finite at update {n_updates} although the loss is finite. The model "
-            "was not changed by this step. Lower the learning rate or beta."
-        )
-
-
-def legacy_team_settings(data: dict[str, Any]) -> dict[str, Any]:
-    """
-    Team settings of a checkpoint saved before the team env owned them (sb3_emix 0.1 kept
-    ``black_death`` and ``reward_aggregation`` as model attributes).
-
-    :param data: the checkpoint's saved attributes
-    :return: the keyword arguments of :func:`make_team_vec_env` it records
-    """
-    return {k: data[k] for k in ("black_death", "reward_aggregation") if k in data}
-
-
-def check_structure_unchanged(data: dict[str, Any], kwargs: dict[str, Any], path: Any) -> None:
-    """
-    Refuse ``load`` keyword arguments that would change the saved networks' structure.
-
-    :param data: the checkpoint's saved attributes
-    :param kwargs: the keyword arguments given to ``load``
-    :param path: the checkpoint, for the message
-    """
-    saved = data.get("policy_kwargs") or {}
-    for key in ("n_target_mixers", "mixer", "surprise_update"):
-        if key in kwargs and key in saved and kwargs[key] != saved[key]:
-            raise ValueError(
-                f"{key}={kwargs[key]!r} cannot be set when loading {path}: the checkpoint's networks were built "
-                f"with {key}={saved[key]!r}. Load it without {key}, or train a new model with the setting you want."
-            )
-    if kwargs.get("beta", 0) > 0 and not saved.get("use_surprise", True):
-        raise ValueError(
-            f"beta={kwargs['beta']} cannot be set when loading {path}: the checkpoint was trained with beta=0 "
-            "and has no surprise mixer. Load it without beta, or train a new model with beta > 0."
-        )
-
-
-def describe_team_space(observation_space: Any, action_space: Any) -> str:
-    """
-    One line on a team VecEnv's sizes, for error messages.
-
-    :param observation_space: the team Dict observation space
-    :param action_space: the team ``MultiDiscrete`` action space
-    :return: e.g. ``"3 agents, 18 observations, 5 actions, state 54"``
-    """
-    try:
-        n_agents, obs_dim = observation_space["obs"].shape
-        state = observation_space["state"].shape[0] if "state" in observation_space.spaces else "none"
-        return f"{n_agents} agents, {obs_dim} observations, {int(action_space.nvec[0])} actions, state {state}"
-    except (KeyError, TypeError, AttributeError, ValueError):
-        return f"observations {observation_space}, actions {action_space}"
-
-
-def check_team_observation(observation: Any) -> None:
-    """
-    Check that ``observation`` is a team observation (what a team VecEnv's ``reset``/``step`` return).
-
-    :param observation: what was given to :meth:`EMIX.predict`
-    """
-    if isinstance(observation, dict) and {"obs", "action_mask"} <= set(observation):
-        return
-    given = (
-        f"a dict with keys {sorted(map(str, observation))} (a PettingZoo per-agent observation?)"
-        if isinstance(observation, dict)
-        else f"a {type(observation).__name__}"
-    )
-    raise ValueError(
-        f"EMIX.predict takes the team observation, a dict with keys {sorted(TEAM_OBS_KEYS)} (and 'state' "
-        f"when the env has one), got {given}. Step the env through its team VecEnv: "
-        "env = sb3_emix.make_team_vec_env(parallel_env); obs = env.reset(); actions, state = "
-        "model.predict(obs, state); obs, rewards, dones, infos = env.step(actions)."
-    )
-
-
-def check_team_vec_env(env: VecEnv) -> None:
-    """
-    Check that ``env`` is a team VecEnv (from :func:`make_team_vec_env`).
-
-    :param env: the VecEnv
-    """
-    space = env.observation_space
-    if not hasattr(space, "spaces") or not TEAM_OBS_KEYS <= set(space.spaces):
-        raise TypeError(
-            f"EMIX needs a team VecEnv (observations with keys {sorted(TEAM_OBS_KEYS)}), got observation "
-            f"space {space}. Pass the PettingZoo ParallelEnv itself, or sb3_emix.make_team_vec_env(env)."
-        )
+            raise other_env_error(path, data, env) from error

@@ -1,6 +1,6 @@
 """The learner process of ``overlap_learning``: gradient steps on a second core, beside the env.
 
-A thread was not enough (docs/benchmarks.md, issue 9): the learner's thousand small torch ops
+A thread was not enough (docs/benchmarks.md, "Overlapped learning"): the learner's thousand small torch ops
 per step need the GIL between kernels, and so does the pure-Python env, so they took turns. A
 process has its own interpreter. The policy's parameters and buffers live in shared memory, so
 both processes see one copy of the weights: the learner receives each round's batches (drawn in
@@ -13,20 +13,20 @@ after the main process last had it, and comes back before the main process reads
 
 from __future__ import annotations
 
+import copy
+import functools
 import signal
 import traceback
 import weakref
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
 import torch.multiprocessing as mp
 
 from sb3_emix.buffers import EpisodeBatch
-from sb3_emix.policies import EMIXPolicy
-
-# What the learner's copy of the algorithm holds: everything _gradient_steps and _loss read.
-LEARNER_ATTRIBUTES = ("gamma", "beta", "max_grad_norm")
+from sb3_emix.loss import LossSettings, gradient_steps
+from sb3_emix.policies import EMIXPolicy, RNNAgent
 
 
 def to_numpy(value: Any) -> Any:
@@ -70,21 +70,17 @@ class LearnerError(RuntimeError):
     """The learner process died, or raised an exception that could not be sent back as it was."""
 
 
-def _serve(connection: Any, algorithm_class: type, policy: EMIXPolicy, threads: int) -> None:
+def _serve(connection: Any, policy: EMIXPolicy, threads: int) -> None:
     """
     The learner process: take rounds of gradient steps on ``policy`` (in shared memory) on request.
 
     :param connection: its end of the pipe to the main process
-    :param algorithm_class: the algorithm's class, whose ``_gradient_steps`` and ``_loss`` run here
     :param policy: the policy, its parameters in shared memory
     :param threads: torch threads to use (the main process's)
     """
     # Ctrl-C is the main process's to handle: it waits for the round in progress to finish.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     th.set_num_threads(threads)
-    # The algorithm's own methods, on an instance holding only what they read.
-    learner = object.__new__(algorithm_class)
-    learner.policy = policy
     policy.set_training_mode(True)
     while True:
         try:
@@ -96,21 +92,22 @@ def _serve(connection: Any, algorithm_class: type, policy: EMIXPolicy, threads: 
         if request == "optimizer":
             connection.send(to_numpy(policy.optimizer.state_dict()))
             continue
-        batches, learning_rates, attributes, n_updates, optimizer_state = args
-        learner.__dict__.update(attributes, _n_updates=n_updates)
+        batches, learning_rates, settings, n_updates, optimizer_state = args
+        done = []  # one entry per optimizer step taken
         try:
             if optimizer_state is not None:
                 policy.optimizer.load_state_dict(to_torch(optimizer_state))
             for group, learning_rate in zip(policy.optimizer.param_groups, learning_rates):
                 group["lr"] = learning_rate
-            logs = learner._gradient_steps(to_torch(batches))
+            count = functools.partial(done.append, 1)
+            logs = gradient_steps(policy, to_torch(batches), LossSettings(*settings), n_updates, count)
             connection.send(("done", logs))
         except BaseException as error:  # sent to the main process, which raises it
             details = "".join(traceback.format_exception(error))
             try:
-                connection.send(("error", error, learner._n_updates - n_updates, details))
+                connection.send(("error", error, len(done), details))
             except Exception:  # the exception itself does not pickle
-                connection.send(("error", None, learner._n_updates - n_updates, details))
+                connection.send(("error", None, len(done), details))
 
 
 def _stop(process: Any, connection: Any) -> None:
@@ -127,32 +124,30 @@ def _stop(process: Any, connection: Any) -> None:
 
 class LearnerProcess:
     """
-    A learner process for one algorithm instance (``overlap_learning``): one round of gradient
-    steps at a time, started by :meth:`start` and waited for by :meth:`join`.
+    A learner process for one policy: one round of gradient steps at a time, started by
+    :meth:`start` and waited for by :meth:`join`.
 
     Starting it moves the policy's parameters and buffers into shared memory (in place: every
     reference to them stays valid). The process is spawned, not forked, so a script using it
     needs the usual ``if __name__ == "__main__":`` guard.
 
-    :param algorithm: the algorithm (an :class:`~sb3_emix.EMIX`); its class's ``_gradient_steps``
-        and ``_loss`` run in the process, with its policy and :data:`LEARNER_ATTRIBUTES`
+    :param policy: the policy it trains
     """
 
-    def __init__(self, algorithm: Any) -> None:
-        policy = algorithm.policy
+    def __init__(self, policy: EMIXPolicy) -> None:
         policy.share_memory()
         context = mp.get_context("spawn")
         self._connection, child = context.Pipe()
         self._process = context.Process(
             target=_serve,
-            args=(child, type(algorithm), policy, th.get_num_threads()),
+            args=(child, policy, th.get_num_threads()),
             name="sb3-emix-learner",
             daemon=True,
         )
         self._process.start()
         child.close()
         self._running = False
-        # Ends the process when the algorithm is garbage collected (and at exit: it is a daemon).
+        # Ends the process when its owner is garbage collected (and at exit: it is a daemon).
         self._finalizer = weakref.finalize(self, _stop, self._process, self._connection)
 
     def died(self) -> LearnerError:
@@ -179,40 +174,42 @@ class LearnerProcess:
 
     def start(
         self,
-        algorithm: Any,
         batches: list[EpisodeBatch],
+        settings: LossSettings,
+        learning_rates: list[float],
+        n_updates: int,
         optimizer_state: dict[str, Any] | None = None,
     ) -> None:
         """
-        Start a round of one gradient step per batch, with the algorithm's settings as they are now
-        (:data:`LEARNER_ATTRIBUTES`, the learning rates, the update count for error messages).
+        Start a round of one gradient step per batch.
 
-        :param algorithm: the algorithm the process was started for
         :param batches: the round's batches, in order
+        :param settings: the algorithm's settings as they are now
+        :param learning_rates: each optimizer parameter group's learning rate
+        :param n_updates: gradient steps taken so far, for error messages
         :param optimizer_state: the optimizer state dict to load first, or ``None`` to keep the learner's
         """
-        attributes = {name: getattr(algorithm, name) for name in LEARNER_ATTRIBUTES}
-        learning_rates = [group["lr"] for group in algorithm.policy.optimizer.param_groups]
         state = None if optimizer_state is None else to_numpy(optimizer_state)
-        request = ("steps", to_numpy(batches), learning_rates, attributes, algorithm._n_updates, state)
+        request = ("steps", to_numpy(batches), learning_rates, tuple(settings), n_updates, state)
         self._connection.send(request)
         self._running = True
 
-    def join(self) -> tuple[list[dict[str, float]], int, BaseException | None]:
+    def join(self) -> RoundResult:
         """
         Wait for the round in progress, if any.
 
-        :return: each step's logs, the number of steps taken, and what the round raised (``None``
-            if it finished; the logs are then empty, the steps those before the error)
+        :return: what the round did (empty when none was running)
         """
         if not self._running:
-            return [], 0, None
+            return RoundResult([], 0, None)
         self._running = False
         reply = self._receive()
         if reply[0] == "done":
-            return reply[1], len(reply[1]), None
+            return RoundResult(reply[1], len(reply[1]), None)
         _, error, n_done, details = reply
-        return [], n_done, error if error is not None else LearnerError(f"The learner process raised:\n{details}")
+        if error is None:
+            error = LearnerError(f"The learner process raised:\n{details}")
+        return RoundResult([], n_done, error)
 
     def optimizer_state(self) -> dict[str, Any]:
         """The learner's optimizer state dict (call after :meth:`join`)."""
@@ -235,3 +232,95 @@ class LearnerProcess:
     def close(self) -> None:
         """End the process."""
         self._finalizer()
+
+
+class RoundResult(NamedTuple):
+    """
+    What one round of gradient steps in the learner process did.
+
+    :param logs: each step's statistics (empty when the round raised)
+    :param n_done: gradient steps taken (those before the error, when it raised)
+    :param error: what the round raised, or ``None``
+    """
+
+    logs: list[dict[str, float]]
+    n_done: int
+    error: BaseException | None
+
+
+class OverlapLearning:
+    """
+    Everything ``overlap_learning`` adds to an algorithm: the learner process, the acting copy
+    of the agent, and where the optimizer's state is.
+
+    The optimizer's state is in one place at a time: it goes to the learner with the first round
+    after the main process last had it, and :meth:`wait` with ``take_optimizer=True`` brings it
+    back before the main process reads or changes it.
+
+    :param policy: the policy trained in the learner process
+    """
+
+    def __init__(self, policy: EMIXPolicy) -> None:
+        self.policy = policy
+        # Acting uses the agent's weights as they were when the round in progress started.
+        self.actor: RNNAgent = copy.deepcopy(policy.agent).requires_grad_(False).eval()
+        self.process: LearnerProcess | None = None
+        # Whether the optimizer's state is the learner process's (newer than policy.optimizer's).
+        self.holds_optimizer = False
+
+    def drop_dead_process(self) -> None:
+        """
+        Forget a learner process that died between rounds (the next round starts a new one); an
+        error if it held the newest optimizer state, which is lost with it.
+        """
+        if self.process is not None and not self.process.alive:
+            error, lost = self.process.died(), self.holds_optimizer
+            self.process, self.holds_optimizer = None, False
+            if lost:
+                raise error
+
+    def start_round(self, batches: list[EpisodeBatch], settings: LossSettings, n_updates: int) -> None:
+        """
+        Start a round of gradient steps in the learner process (started on first use). The
+        acting copy takes the agent's weights as they are now, so the run does not depend on how
+        the processes are scheduled.
+
+        :param batches: the round's batches, drawn in order by the main process
+        :param settings: the algorithm's settings as they are now
+        :param n_updates: gradient steps taken so far
+        """
+        self.actor.load_state_dict(self.policy.agent.state_dict())
+        if self.process is None:
+            self.process = LearnerProcess(self.policy)
+        learning_rates = [group["lr"] for group in self.policy.optimizer.param_groups]
+        state = None if self.holds_optimizer else self.policy.optimizer.state_dict()
+        self.process.start(batches, settings, learning_rates, n_updates, state)
+        self.holds_optimizer = True
+
+    def wait(self, take_optimizer: bool = False) -> RoundResult:
+        """
+        Wait for the round in progress, if any.
+
+        :param take_optimizer: also bring the optimizer's state back into ``policy.optimizer``
+            (for saving, loading or training in the main process)
+        :return: what the round did
+        """
+        if self.process is None:
+            return RoundResult([], 0, None)
+        try:
+            result = self.process.join()
+            take = take_optimizer and self.holds_optimizer and result.error is None
+            state = self.process.optimizer_state() if take else None
+        except LearnerError:
+            # It died: its optimizer state went with it, and the next round starts a new one.
+            self.process, self.holds_optimizer = None, False
+            raise
+        if state is not None:
+            self.policy.optimizer.load_state_dict(state)
+            self.holds_optimizer = False
+        return result
+
+    @property
+    def busy(self) -> bool:
+        """Whether a round is in progress."""
+        return self.process is not None and self.process.busy

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
@@ -663,6 +664,60 @@ class EMIXPolicy(BasePolicy):
         prev = th.full((n_envs, self.n_agents), -1, dtype=th.long, device=self.device)
         return hidden, prev
 
+    def reset_states(
+        self, hidden: th.Tensor, prev_actions: th.Tensor, episode_starts: np.ndarray
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The recurrent state with the env copies that start a new episode reset: a zero hidden
+        state and no previous action there (:meth:`initial_state`), the others unchanged.
+
+        :param hidden: [n_envs, N, H] GRU state
+        :param prev_actions: [n_envs, N] previous actions
+        :param episode_starts: [n_envs] bool, the copies whose new episode starts now
+        :return: hidden state and previous actions
+        """
+        starts = th.as_tensor(episode_starts, device=self.device)
+        return hidden.masked_fill(starts[:, None, None], 0.0), prev_actions.masked_fill(starts[:, None], -1)
+
+    def predict(
+        self,
+        observation: dict[str, np.ndarray],
+        state: tuple[np.ndarray, np.ndarray] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        epsilon: float = 0.0,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """
+        Joint actions for a team observation, carrying the GRU state as sb3-contrib's recurrent
+        policies do.
+
+        :param observation: team observation dict (``[n_envs, ...]`` per key, or one env's)
+        :param state: ``(hidden [n_envs, N, H], previous actions [n_envs, N])`` returned by the
+            last call, or ``None`` at the start
+        :param episode_start: [n_envs] bool, where a new episode starts (state is reset there)
+        :param deterministic: unused: exploration is ``epsilon``, which the algorithm owns
+            (:meth:`EMIX.predict` passes its rate unless ``deterministic``)
+        :param epsilon: probability that an agent acts uniformly among its available actions
+        :return: actions ([n_envs, N], or [N] for one env's observation) and the next state
+        """
+        vectorized = np.asarray(observation["obs"]).ndim == 3
+        if not vectorized:
+            observation = {k: np.asarray(v)[None] for k, v in observation.items()}
+        obs = th.as_tensor(observation["obs"], device=self.device)
+        action_mask = th.as_tensor(observation["action_mask"], device=self.device).bool()
+        n = obs.shape[0]
+        if state is None:
+            hidden, prev = self.initial_state(n)
+        else:
+            hidden = th.as_tensor(np.asarray(state[0]), device=self.device, dtype=th.float32)
+            prev = th.as_tensor(np.asarray(state[1]), device=self.device, dtype=th.long)
+        if episode_start is not None:
+            hidden, prev = self.reset_states(hidden, prev, np.asarray(episode_start, dtype=bool).reshape(n))
+        actions_th, hidden = self.act(obs.float(), action_mask, hidden, prev, epsilon)
+        actions = actions_th.cpu().numpy()
+        next_state = (hidden.cpu().numpy(), actions)
+        return (actions if vectorized else actions[0]), next_state
+
     def act(
         self,
         obs: th.Tensor,
@@ -700,7 +755,7 @@ class EMIXPolicy(BasePolicy):
         """
         Greedy joint actions for one step from a fresh (episode-start) hidden state.
 
-        Recurrent use goes through :meth:`EMIX.predict`, which carries the hidden state.
+        Recurrent use goes through :meth:`predict`, which carries the hidden state.
 
         :param obs: team observation dict of tensors ([E, ...] per key)
         :param deterministic: unused; acting here is always greedy

@@ -32,6 +32,10 @@ RESET_KEY = "sb3_emix_reset"
 REWARD_AGGREGATIONS = ("sum", "mean")
 
 ParallelEnvLike = ParallelEnv | Callable[[], ParallelEnv]
+# Keys of every team observation ("state" too, when the env implements state()).
+TEAM_OBS_KEYS = {"obs", "action_mask", "alive"}
+# The team env's own settings: how it is built around a ParallelEnv (make_team_vec_env's arguments).
+TEAM_SETTINGS = ("black_death", "reward_aggregation")
 
 
 class TeamResetRecord(TypedDict):
@@ -491,13 +495,46 @@ def team_env_settings(env: VecEnv) -> dict[str, Any]:
     The team settings a team VecEnv was built with, read through any VecEnv wrappers.
 
     :param env: a team VecEnv from :func:`make_team_vec_env`
-    :return: ``{"black_death": ..., "reward_aggregation": ...}``, the keyword arguments that
-        rebuild the same team view around a ParallelEnv
+    :return: ``{"black_death": ..., "reward_aggregation": ...}`` (:data:`TEAM_SETTINGS`), the
+        keyword arguments that rebuild the same team view around a ParallelEnv
     """
     return {
         "black_death": bool(getattr(env, "black_death", False)),
         "reward_aggregation": getattr(env, "reward_aggregation", "sum"),
     }
+
+
+def as_team_vec_env(
+    env: ParallelEnvLike | VecEnv,
+    n_envs: int = 1,
+    num_cpus: int = 0,
+    black_death: bool | None = None,
+    reward_aggregation: str | None = None,
+) -> VecEnv:
+    """
+    The team VecEnv an algorithm trains on: a ParallelEnv (or a callable returning one) is
+    wrapped by :func:`make_team_vec_env`; a team VecEnv is checked and returned as it is, and
+    since it owns its team settings, any given here must match its own.
+
+    :param env: a ParallelEnv, a zero-argument callable returning one, or a team VecEnv
+    :param n_envs: env copies when wrapping
+    :param num_cpus: worker processes for the copies when wrapping
+    :param black_death: allow agents to leave (``None``: ``False`` when wrapping, the VecEnv's own otherwise)
+    :param reward_aggregation: ``"sum"`` or ``"mean"`` (``None``: ``"sum"`` when wrapping, the VecEnv's own)
+    :return: the team VecEnv
+    """
+    if not isinstance(env, VecEnv):
+        return make_team_vec_env(env, n_envs, num_cpus, bool(black_death), reward_aggregation or "sum")
+    check_team_vec_env(env)
+    given = {"black_death": black_death, "reward_aggregation": reward_aggregation}
+    own = team_env_settings(env)
+    differing = {k: v for k, v in given.items() if v is not None and v != own[k]}
+    if differing:
+        raise ValueError(
+            f"{differing} differ from the team VecEnv's own settings {own}: they are "
+            "env settings. Pass them to make_team_vec_env, or pass EMIX the ParallelEnv itself."
+        )
+    return env
 
 
 def make_team_vec_env(
@@ -544,3 +581,54 @@ def make_team_vec_env(
         black_death=black_death,
     )
     return VecMonitor(team) if monitor else team
+
+
+def describe_team_space(observation_space: Any, action_space: Any) -> str:
+    """
+    One line on a team VecEnv's sizes, for error messages.
+
+    :param observation_space: the team Dict observation space
+    :param action_space: the team ``MultiDiscrete`` action space
+    :return: e.g. ``"3 agents, 18 observations, 5 actions, state 54"``
+    """
+    try:
+        n_agents, obs_dim = observation_space["obs"].shape
+        state = observation_space["state"].shape[0] if "state" in observation_space.spaces else "none"
+        return f"{n_agents} agents, {obs_dim} observations, {int(action_space.nvec[0])} actions, state {state}"
+    except (KeyError, TypeError, AttributeError, ValueError):
+        return f"observations {observation_space}, actions {action_space}"
+
+
+def check_team_observation(observation: Any) -> None:
+    """
+    Check that ``observation`` is a team observation (what a team VecEnv's ``reset``/``step`` return).
+
+    :param observation: what was given to :meth:`EMIX.predict`
+    """
+    if isinstance(observation, dict) and {"obs", "action_mask"} <= set(observation):
+        return
+    given = (
+        f"a dict with keys {sorted(map(str, observation))} (a PettingZoo per-agent observation?)"
+        if isinstance(observation, dict)
+        else f"a {type(observation).__name__}"
+    )
+    raise ValueError(
+        f"EMIX.predict takes the team observation, a dict with keys {sorted(TEAM_OBS_KEYS)} (and 'state' "
+        f"when the env has one), got {given}. Step the env through its team VecEnv: "
+        "env = sb3_emix.make_team_vec_env(parallel_env); obs = env.reset(); actions, state = "
+        "model.predict(obs, state); obs, rewards, dones, infos = env.step(actions)."
+    )
+
+
+def check_team_vec_env(env: VecEnv) -> None:
+    """
+    Check that ``env`` is a team VecEnv (from :func:`make_team_vec_env`).
+
+    :param env: the VecEnv
+    """
+    space = env.observation_space
+    if not hasattr(space, "spaces") or not TEAM_OBS_KEYS <= set(space.spaces):
+        raise TypeError(
+            f"EMIX needs a team VecEnv (observations with keys {sorted(TEAM_OBS_KEYS)}), got observation "
+            f"space {space}. Pass the PettingZoo ParallelEnv itself, or sb3_emix.make_team_vec_env(env)."
+        )

@@ -281,7 +281,7 @@ def test_agent_step_matches_the_sequence_forward():
 def test_chunked_backward_gives_the_whole_batch_gradient_step(tmp_path, monkeypatch):
     from stable_baselines3.common.logger import configure
 
-    import sb3_emix.emix as emix_module
+    import sb3_emix.loss as loss_module
     from sb3_emix import EMIX
 
     model = toy_model(beta=0.1)
@@ -290,7 +290,7 @@ def test_chunked_backward_gives_the_whole_batch_gradient_step(tmp_path, monkeypa
     model.save_replay_buffer(tmp_path / "b.pkl")
     results = []
     for rows in (10**9, 1):  # one pass over the batch, then one episode per pass
-        monkeypatch.setattr(emix_module, "MAX_ROWS_PER_CHUNK", rows)
+        monkeypatch.setattr(loss_module, "MAX_ROWS_PER_CHUNK", rows)
         run = EMIX.load(tmp_path / "m.zip", device="cpu")
         run.load_replay_buffer(tmp_path / "b.pkl")
         run.set_logger(configure(None, []))

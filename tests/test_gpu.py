@@ -18,7 +18,7 @@ def test_cuda_training_keeps_networks_and_batches_on_the_gpu(tmp_path):
     model.learn(120)
     assert model._n_updates > 0
     assert all(p.is_cuda for p in model.policy.parameters())
-    assert model._rollout[1].is_cuda
+    assert model._last_rnn_states[0].is_cuda
     batch = model.replay_buffer.sample(4)
     assert batch.obs.is_cuda and batch.action_mask.is_cuda
     model.save(tmp_path / "m.zip")

@@ -23,9 +23,9 @@ class LaggedSequential(EMIX):
     """
 
     def _acting_agent(self):
-        if self._actor is None:
-            self._actor = copy.deepcopy(self.policy.agent)
-        return self._actor
+        if getattr(self, "_lagged_agent", None) is None:
+            self._lagged_agent = copy.deepcopy(self.policy.agent)
+        return self._lagged_agent
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         self._acting_agent().load_state_dict(self.policy.agent.state_dict())
@@ -63,7 +63,7 @@ def assert_same_optimizer_state(a: EMIX, b: EMIX) -> None:
 
 def idle(model: EMIX) -> bool:
     """No round of gradient steps in progress."""
-    return model._learner is None or not model._learner.busy
+    return model._overlap is None or not model._overlap.busy
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"beta": 0.0, "n_target_mixers": 1}, {"n_envs": 2}])
@@ -86,7 +86,7 @@ def test_overlapped_runs_with_one_seed_give_identical_parameters():
 
 def test_learn_returns_with_its_last_gradient_steps_finished_and_logged():
     model = toy_model(overlap_learning=True).learn(120)
-    assert idle(model) and model._learner.alive  # the process stays for the next learn()
+    assert idle(model) and model._overlap.process.alive  # the process stays for the next learn()
     assert model.logger.name_to_value["train/n_updates"] == model._n_updates > 0
 
 
@@ -137,22 +137,22 @@ def test_parameters_and_settings_changed_between_learn_calls_reach_the_learner_p
 
 def test_a_killed_learner_process_is_reported_and_a_new_one_takes_over():
     model = toy_model(overlap_learning=True).learn(60)
-    first = model._learner
+    first = model._overlap.process
     first._process.kill()
     first._process.join()
     model._train_in_background(1, 4)  # a dead process is replaced before a round starts
-    assert model._learner is not first and model._learner.alive
-    model._learner._process.kill()
+    assert model._overlap.process is not first and model._overlap.process.alive
+    model._overlap.process._process.kill()
     with pytest.raises(RuntimeError, match="learner process of overlap_learning ended unexpectedly"):
         model.learn(60, reset_num_timesteps=False)
-    assert model._learner is None
+    assert model._overlap.process is None
     model.learn(60, reset_num_timesteps=False)
     assert idle(model)
     # Dead between rounds while it held the newest optimizer state: that loss is reported too.
     model._train_in_background(1, 4)
-    model._finish_learning()
-    model._learner._process.kill()
-    model._learner._process.join()
+    model._sync_learner()
+    model._overlap.process._process.kill()
+    model._overlap.process._process.join()
     with pytest.raises(RuntimeError, match="ended unexpectedly"):
         model._train_in_background(1, 4)
 
@@ -160,9 +160,9 @@ def test_a_killed_learner_process_is_reported_and_a_new_one_takes_over():
 def test_saving_after_the_learner_process_died_with_the_optimizer_state_refuses_and_writes_nothing(tmp_path):
     model = toy_model(overlap_learning=True).learn(60)
     model._train_in_background(1, 4)
-    model._finish_learning()  # the newest optimizer state is still the learner's
-    model._learner._process.kill()
-    model._learner._process.join()
+    model._sync_learner()  # the newest optimizer state is still the learner's
+    model._overlap.process._process.kill()
+    model._overlap.process._process.join()
     with pytest.raises(RuntimeError, match="ended unexpectedly"):
         model.save(tmp_path / "model.zip")
     assert not list(tmp_path.iterdir())
@@ -200,13 +200,13 @@ def ctrl_c_raises():
 
 def test_ctrl_c_stops_learn_and_the_learner_process_survives_it_for_the_next_learn(ctrl_c_raises):
     model = toy_model(overlap_learning=True).learn(60)  # the learner starts with SIGINT handled, not ignored
-    learner = model._learner
+    learner = model._overlap.process
     os.kill(learner._process.pid, signal.SIGINT)  # while it waits for a round
     learner._process.join(timeout=1)
     assert learner.alive
     with pytest.raises(KeyboardInterrupt):
         model.learn(300, reset_num_timesteps=False, callback=InterruptBoth(learner._process.pid, 100))
-    assert model._learner is learner and learner.alive and idle(model)
+    assert model._overlap.process is learner and learner.alive and idle(model)
     updates = model._n_updates
     model.learn(60, reset_num_timesteps=False)
-    assert model._learner is learner and model._n_updates > updates
+    assert model._overlap.process is learner and model._n_updates > updates

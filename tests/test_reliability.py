@@ -333,8 +333,17 @@ def test_non_finite_state_and_agentless_envs_are_refused():
 
 def test_the_buffer_stores_whole_episodes_only():
     model = toy_model()
-    with pytest.raises(TypeError, match="add_episode"):
-        model.replay_buffer.add(None, None, None, None, None, None)
+    env = make_team_vec_env(ToyEnv(max_steps=3), n_envs=2)
+    obs, buffer = env.reset(), model.replay_buffer
+    for step in range(3):
+        actions = np.zeros((2, 2), dtype=np.int64)
+        new_obs, rewards, dones, infos = env.step(actions)
+        buffer.add(obs, new_obs, actions, rewards, dones, infos)  # SB3's ReplayBuffer.add
+        obs = new_obs
+        assert buffer.size() == (2 if step == 2 else 0)  # an episode is stored when it ends
+    new_obs, rewards, dones, infos = env.step(actions)
+    buffer.add(obs, new_obs, actions, rewards, dones, infos)
+    assert buffer.drop_unfinished() == 2 and buffer.size() == 2  # one step of each copy, dropped
     from sb3_emix import EpisodeReplayBuffer
 
     with pytest.raises(ValueError, match="optimize_memory_usage"):

@@ -162,7 +162,7 @@ def test_evaluate_policy_returns_team_returns():
 def test_hidden_state_travels_through_predict_only():
     model = toy_model()
     model.learn(60)
-    rollout_hidden = model._rollout[1].clone()
+    rollout_hidden = model._last_rnn_states[0].clone()
     env = make_team_vec_env(ToyEnv(), n_envs=2)
     obs = env.reset()
     _, state = model.predict(obs, deterministic=True)
@@ -175,7 +175,7 @@ def test_hidden_state_travels_through_predict_only():
     reset = model.predict(obs, state, episode_start=np.array([True, False]), deterministic=True)[1][0]
     np.testing.assert_allclose(reset[0], q_fresh[0], rtol=1e-6)
     np.testing.assert_allclose(reset[1], q_first[1], rtol=1e-6)
-    th.testing.assert_close(model._rollout[1], rollout_hidden)  # training rollout untouched
+    th.testing.assert_close(model._last_rnn_states[0], rollout_hidden)  # training rollout untouched
     single, _ = model.predict({k: v[0] for k, v in obs.items()}, deterministic=True)
     assert single.shape == (2,)
 

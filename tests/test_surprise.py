@@ -15,6 +15,7 @@ from test_reference_loss import BETA, model_for, synthetic_batch
 from toy_env import ToyEnv
 
 from sb3_emix import EMIX
+from sb3_emix.loss import surprise_term
 from sb3_emix.policies import RunningMoments, SurpriseScale
 
 
@@ -25,7 +26,7 @@ def scaled_term(batch) -> tuple[th.Tensor, th.Tensor]:
     b, t, n = batch.actions.shape
     q = th.randn(b, t, n, generator=g, dtype=th.float64)
     q_next = th.randn(b, t, n, generator=g, dtype=th.float64)
-    return model._surprise_term(batch, q, q_next)
+    return surprise_term(model.policy, batch, q, q_next, BETA)
 
 
 def batch_and_model():
@@ -54,7 +55,7 @@ def test_the_term_is_clipped_at_c_reward_rms():
         model.policy.surprise_mixer.main_net[2].bias.add_(1e3)
     b, t, n = batch.actions.shape
     q = th.randn(b, t, n, dtype=th.float64)
-    _, term = model._surprise_term(batch, q, q)
+    _, term = surprise_term(model.policy, batch, q, q, BETA)
     scale = model.policy.surprise_scale
     bound = BETA * SurpriseScale.CLIP * scale.reward.rms()
     real = batch.mask.bool()

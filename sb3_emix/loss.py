@@ -1,0 +1,208 @@
+"""EMIX's loss and gradient steps, as functions of the policy, a batch and a settings record.
+
+The loss body reads term by term like ``docs/algorithm.md`` (QRDQN keeps its
+``quantile_huber_loss`` the same way). Everything it reads is in its arguments, so the learner
+process of ``overlap_learning`` calls the same functions with nothing else to fill in.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from typing import NamedTuple
+
+import torch as th
+
+from sb3_emix.buffers import EpisodeBatch
+from sb3_emix.policies import EMIXPolicy
+from sb3_emix.utils import deferred_interrupt
+
+# Agent-steps (episodes x (T+1) x N) per backward pass: bounds the learner's activation memory.
+MAX_ROWS_PER_CHUNK = 8192
+
+
+class LossSettings(NamedTuple):
+    """
+    The algorithm's settings that a gradient step reads (the policy holds the rest: its
+    networks, the surprise reading, the running statistics).
+
+    :param gamma: discount factor
+    :param beta: weight of the surprise term
+    :param max_grad_norm: clip of the global gradient norm
+    """
+
+    gamma: float
+    beta: float
+    max_grad_norm: float
+
+
+def surprise_term(
+    policy: EMIXPolicy, batch: EpisodeBatch, q: th.Tensor, q_next: th.Tensor, beta: float
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The energy E = lse' - lse of the fixed surprise mixer and the term the TD target adds.
+
+    ``frozen``: ``beta * E`` on the raw inputs. ``scaled``: the inputs standardised by running
+    statistics and ``beta * rho_r * clip(E / rho_E, -c, c)``; this batch updates the
+    statistics first (:class:`~sb3_emix.policies.SurpriseScale`).
+
+    :param policy: the policy (its surprise mixer, and its running statistics for ``scaled``)
+    :param batch: sampled episodes
+    :param q: [B, T, N] Q-values of the actions taken
+    :param q_next: [B, T, N] target Q-values of the next actions
+    :param beta: weight of the term
+    :return: E and the term, each [B, T]
+    """
+    t, alive = batch.rewards.shape[1], batch.alive
+    sigma = batch.obs.std(-1, correction=0)  # [B, T+1, N] within each agent's observation
+    state = batch.state
+    scale = policy.surprise_scale
+    if scale is not None:
+        agent_steps = batch.mask.unsqueeze(-1) * alive[:, :t]  # [B, T, N] alive agents of real steps
+        scale.reward.update(batch.rewards, batch.mask)
+        scale.state.update(state[:, :t], batch.mask)
+        scale.q.update(q, agent_steps)
+        scale.sigma.update(sigma[:, :t], agent_steps)
+        state, sigma = scale.state.standardise(state), scale.sigma.standardise(sigma)
+        q, q_next = scale.q.standardise(q), scale.q.standardise(q_next)
+    lse, lse_next = policy.surprise_mixer.energy_pair(state, sigma, alive, q, q_next)
+    energy = lse_next - lse
+    if scale is None:
+        return energy, beta * energy
+    scale.energy.update(energy, batch.mask)
+    return energy, scale.term(energy, beta)
+
+
+def emix_loss(
+    policy: EMIXPolicy, batch: EpisodeBatch, settings: LossSettings, n_real: th.Tensor | None = None
+) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+    """
+    The EMIX loss of ``docs/algorithm.md``, term by term.
+
+    :param policy: the policy whose networks are trained
+    :param batch: sampled episodes
+    :param settings: gamma, beta and the gradient clip
+    :param n_real: real transitions of the whole batch when ``batch`` is one chunk of it
+        (sums over chunks then add up to the whole batch's loss); default: this batch's
+    :return: the loss and detached statistics for the logger
+    """
+    n_real = batch.mask.sum() if n_real is None else n_real
+    t = batch.rewards.shape[1]
+    mask = batch.mask  # [B, T]
+    no_action = th.full_like(batch.actions[:, :1], -1)
+    prev_actions = th.cat([no_action, batch.actions], dim=1)  # [B, T+1, N]
+    q_all, _ = policy.agent(batch.obs, prev_actions)  # [B, T+1, N, A]
+    q = q_all[:, :t].gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)  # [B, T, N]
+    q_tot = policy.mixer(q, batch.state[:, :t]).squeeze(0)  # [B, T]
+    with th.no_grad():
+        target_q_all, _ = policy.agent_target(batch.obs, prev_actions)  # [B, T+1, N, A]
+        # Double Q: the online agent picks the next action among the available ones.
+        next_action_mask = batch.action_mask[:, 1:]
+        a_next = q_all[:, 1:].detach().masked_fill(~next_action_mask, -th.inf).argmax(-1, keepdim=True)
+        q_next = target_q_all[:, 1:].gather(-1, a_next).squeeze(-1)  # [B, T, N]
+        # Maxmin: the smallest of the m target mixers (the m latest mixer snapshots).
+        q_tot_next = policy.mixer_targets(q_next, batch.state[:, 1:]).min(0).values  # [B, T]
+        # Only a true terminal stops bootstrapping; a time limit (truncation) bootstraps.
+        target = batch.rewards + settings.gamma * (1.0 - batch.terminated) * q_tot_next  # [B, T]
+
+    stats: dict[str, th.Tensor] = {}
+    if policy.use_surprise:
+        with th.no_grad():
+            # Algorithm 1: only theta is updated; E is a stop-gradient term of the target, and
+            # the surprise mixer, never trained, is its own target.
+            energy, term = surprise_term(policy, batch, q, q_next, settings.beta)  # [B, T]
+        target = target + term
+        stats.update(
+            energy_ratio=(energy * mask).sum() / n_real,
+            surprise_abs=(term.abs() * mask).sum() / n_real,
+            reward_abs=(batch.rewards.abs() * mask).sum() / n_real,
+        )
+
+    td = (q_tot - target) * mask
+    loss = (td**2).sum() / n_real
+    stats.update(
+        loss=loss.detach(),
+        td_error_abs=td.detach().abs().sum() / n_real,
+        q_taken_mean=(q_tot.detach() * mask).sum() / n_real,
+        target_mean=(target * mask).sum() / n_real,
+    )
+    return loss, stats
+
+
+def gradient_steps(
+    policy: EMIXPolicy,
+    batches: Iterable[EpisodeBatch],
+    settings: LossSettings,
+    n_updates: int,
+    on_update: Callable[[], None],
+) -> list[dict[str, float]]:
+    """
+    One gradient step per batch.
+
+    :param policy: the policy to train (its optimizer steps)
+    :param batches: sampled episodes
+    :param settings: gamma, beta and the gradient clip
+    :param n_updates: gradient steps taken before these, for error messages
+    :param on_update: called right after each optimizer step, as part of it: a Ctrl-C lands
+        before both or after both, so the caller's update count always matches the weights
+    :return: each step's statistics
+    """
+    logs: list[dict[str, float]] = []
+    for batch in batches:
+        policy.optimizer.zero_grad(set_to_none=True)
+        n_real = batch.mask.sum()
+        totals: dict[str, th.Tensor] = {}
+        # Long episodes (RWARE: 500 steps) go through in chunks of whole episodes, each loss
+        # divided by the whole batch's n_real: the gradients add up to the whole batch's, and
+        # activation memory stays bounded.
+        for chunk in batch.chunks(MAX_ROWS_PER_CHUNK):
+            loss, stats = emix_loss(policy, chunk, settings, n_real)
+            loss.backward()
+            for key, value in stats.items():
+                totals[key] = totals.get(key, 0.0) + value
+        values = batch_statistics(totals)
+        grad_norm = th.nn.utils.clip_grad_norm_(policy.online_parameters, settings.max_grad_norm)
+        raise_if_non_finite(values, grad_norm, n_updates + len(logs))
+        with deferred_interrupt():
+            policy.optimizer.step()
+            on_update()
+        logs.append({**values, "grad_norm": float(grad_norm)})
+    return logs
+
+
+def batch_statistics(totals: dict[str, th.Tensor]) -> dict[str, float]:
+    """
+    The logged statistics of one gradient step, from the sums over its chunks.
+
+    :param totals: each statistic of :func:`emix_loss`, summed over the batch's chunks
+    :return: floats, with ``surprise_to_reward`` (``mean|term| / mean|r|``, NaN without
+        reward) in place of ``reward_abs``
+    """
+    values = dict(zip(totals, th.stack(list(totals.values())).tolist()))
+    if "reward_abs" in values:
+        reward_abs = values.pop("reward_abs")
+        values["surprise_to_reward"] = values["surprise_abs"] / reward_abs if reward_abs > 0 else math.nan
+    return values
+
+
+def raise_if_non_finite(values: dict[str, float], grad_norm: th.Tensor, n_updates: int) -> None:
+    """
+    Refuse a gradient step whose loss or gradient norm is not finite, naming the term (before the
+    optimizer step, so the model is left unchanged).
+
+    :param values: the step's statistics (:func:`batch_statistics`)
+    :param grad_norm: the global gradient norm before clipping
+    :param n_updates: gradient steps taken so far, for the message
+    """
+    if not math.isfinite(values["loss"]):
+        td_broken = not math.isfinite(values["q_taken_mean"])
+        term = "energy" if not td_broken and not math.isfinite(values.get("energy_ratio", 0.0)) else "TD"
+        raise FloatingPointError(
+            f"EMIX's loss became non-finite at update {n_updates} (the {term} term). The model was not changed "
+            "by this step. Lower the learning rate, scale the rewards, or lower beta."
+        )
+    if not th.isfinite(grad_norm):
+        raise FloatingPointError(
+            f"EMIX's gradient became non-finite at update {n_updates} although the loss is finite. The model "
+            "was not changed by this step. Lower the learning rate or beta."
+        )
