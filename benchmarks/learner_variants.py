@@ -1,4 +1,4 @@
-"""The learner's gradient step in fp32, under bf16 autocast, and through ``torch.compile`` (issue 9).
+"""The learner's gradient step in fp32, under bf16 autocast, and through ``torch.compile``.
 
     python benchmarks/learner_variants.py            # a few minutes; prints a table, writes JSON
     python benchmarks/learner_variants.py --quick    # a smoke run; writes nothing unless --out

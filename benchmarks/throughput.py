@@ -5,7 +5,7 @@
 
 Every figure is the median over ``--repeats`` runs; ratios are computed from figures measured
 in the same invocation. Memory figures come from separate processes (peak RSS is per process).
-The per-episode breakdown (issue 9) times the package's own methods through shims installed by
+The per-episode breakdown times the package's own methods through shims installed by
 this script for the measurement and removed after it; the package itself is not changed.
 """
 
@@ -44,7 +44,7 @@ RESULTS = "benchmarks/results/throughput.json"
 PARTS = ("env", "acting", "storing", "sampling", "forward", "backward", "optimizer", "logging")
 # The breakdown's methods: QMIX as in METHODS, EMIX with EMIX's own defaults (whatever they are now).
 BREAKDOWN_METHODS: dict[str, dict[str, Any]] = {"QMIX": METHODS["QMIX"], "EMIX (defaults)": {}}
-# Env copies of the acting table (issue 9, item 5), in-process and with num_cpus=2.
+# Env copies of the acting table, in-process and with num_cpus=2.
 N_ENVS = (1, 2, 4, 8)
 
 
@@ -484,7 +484,7 @@ def main() -> None:
     print(f"\nwrote {out}")
 
 
-# The two settings issue 9 sets targets for: EMIX with no arguments, and QMIX.
+# The two settings with speed targets (docs/benchmarks.md): EMIX with no arguments, and QMIX.
 TARGET_METHODS: dict[str, dict[str, Any]] = {"EMIX": {}, "QMIX": METHODS["QMIX"]}
 
 

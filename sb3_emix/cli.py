@@ -605,7 +605,7 @@ def _import_from_working_directory() -> None:
     """
     Put the working directory first on the import path, as ``python -m`` does, so that
     ``--env mymodule:make_env`` finds ``./mymodule.py``: the ``sb3-emix`` script puts its own
-    ``bin`` folder there instead (issue 10).
+    ``bin`` folder there instead.
     """
     cwd = os.getcwd()
     if not {"", ".", cwd} & set(sys.path):

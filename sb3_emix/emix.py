@@ -19,6 +19,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, 
 from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_emix.arguments import check_arguments
 from sb3_emix.buffers import EpisodeBatch, EpisodeReplayBuffer
 from sb3_emix.learner import OverlapLearning
 from sb3_emix.loss import LossSettings, emix_loss, gradient_steps
@@ -143,24 +144,22 @@ class EMIX(OffPolicyAlgorithm):
                 raise ValueError(f"Unknown policy {policy!r}; EMIX has {list(self.policy_aliases)}")
             # SB3 refuses the "MlpPolicy" string with Dict observations; the class is accepted.
             policy = self.policy_aliases[policy]
-        if buffer_size < 1:
-            raise ValueError(f"buffer_size must be >= 1 (replay buffer capacity in episodes), got {buffer_size}")
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1 (episodes per gradient step), got {batch_size}")
-        if batch_size > buffer_size:
-            raise ValueError(
-                f"batch_size={batch_size} episodes is more than the replay buffer holds (buffer_size={buffer_size} "
-                "episodes), so no gradient step could ever be taken: lower batch_size or raise buffer_size."
-            )
+        check_arguments(
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            gamma,
+            beta,
+            target_update_interval,
+            exploration_initial_eps,
+            exploration_final_eps,
+            exploration_steps,
+            gradient_steps,
+            max_grad_norm,
+        )
         if env is not None:
             env = as_team_vec_env(env, n_envs, num_cpus, black_death, reward_aggregation)
-        if beta < 0:
-            raise ValueError(f"beta must be >= 0, got {beta}")
-        if gradient_steps < 0:
-            raise ValueError(
-                f"gradient_steps must be >= 0 (gradient steps per train_freq), got {gradient_steps}; "
-                "EMIX trains on whole episodes, so SB3's -1 ('one per collected step') has no meaning here."
-            )
         super().__init__(
             policy,
             env,
@@ -218,9 +217,14 @@ class EMIX(OffPolicyAlgorithm):
         return self.policy.n_target_mixers
 
     @property
-    def mixer(self) -> str:
-        """Name of the mixer (owned by the policy)."""
+    def mixer_name(self) -> str:
+        """Name of the mixer (owned by the policy, whose ``mixer`` is the network itself)."""
         return self.policy.mixer_name
+
+    @property
+    def mixer(self) -> str:
+        """The ``mixer`` argument: :attr:`mixer_name`."""
+        return self.mixer_name
 
     @property
     def surprise_update(self) -> str:
@@ -550,7 +554,7 @@ class EMIX(OffPolicyAlgorithm):
         Warn when ``budget`` joint steps cannot fill the replay buffer up to the first gradient step.
 
         ``learning_starts`` and ``batch_size`` count episodes, unlike DQN's steps: a DQN user's
-        ``learning_starts=1000`` waits 25k steps on 25-step episodes (issue 10).
+        ``learning_starts=1000`` would wait 25k steps on 25-step episodes.
 
         :param budget: joint steps this ``learn`` call will collect
         :return: whether it warned

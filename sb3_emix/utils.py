@@ -31,7 +31,7 @@ def deferred_interrupt() -> Iterator[None]:
         yield
         return
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
-        # Nothing to hold back: an ignored SIGINT must not end the run after the block (issue 10).
+        # Nothing to hold back: an ignored SIGINT (a background job's) must not end the run after the block.
         yield
         return
     received: list[tuple[int, Any]] = []

@@ -124,6 +124,14 @@ def check_parallel_env(env: Any) -> None:
             "`from pettingzoo.utils.conversions import aec_to_parallel; env = aec_to_parallel(env)` "
             "or use the package's `parallel_env()` constructor."
         )
+    if isinstance(env, str):
+        # PettingZoo has no registry of env ids (unlike gymnasium.make), so a name cannot be built here.
+        raise TypeError(
+            f"EMIX takes a PettingZoo ParallelEnv, not a name ({env!r}): build the env first, e.g. "
+            "`from sb3_emix.envs import simple_spread; env = simple_spread(N=3, local_ratio=0.0, "
+            "continuous_actions=False)`, or a shipped task with `sb3_emix.presets.make_env(name)` "
+            "(`sb3-emix presets` lists the names)."
+        )
     if not isinstance(env, ParallelEnv):
         raise TypeError(
             f"EMIX takes a PettingZoo ParallelEnv, a zero-argument callable returning one, or a VecEnv "
@@ -303,7 +311,7 @@ class TeamInfoWrapper(BaseParallelWrapper):
         obs, infos, action_mask = self._team(obs, infos, alive)
         # A time limit ends the episode without a true terminal: only terminated stops bootstrapping.
         # The team is terminated only when every agent alive at this step has terminated (or
-        # vanished); if one is truncated, it is still there and the target bootstraps (issue 10).
+        # vanished); if one is truncated, it is still there and the target bootstraps.
         terminated = bool(done and live <= departed)
         truncated = bool(done and not terminated)
         record: TeamStepRecord = {

@@ -2,7 +2,7 @@
 
     python tests/breaks.py            # every break; exit status 1 if one goes unnoticed
 
-Each break is a textual change to ``sb3_emix/emix.py`` or ``sb3_emix/policies.py`` in a copy of
+Each break is a textual change to ``sb3_emix/loss.py`` or ``sb3_emix/policies.py`` in a copy of
 the repository (the working tree is never touched, so runs in progress are not disturbed). A
 break is *caught* when one of :data:`TESTS` fails against the broken copy.
 """
@@ -24,13 +24,13 @@ TESTS = [
     "tests/test_invariants.py",
     "tests/test_ownership.py",
 ]
-LOSS, POLICIES = "sb3_emix/emix.py", "sb3_emix/policies.py"
+LOSS, POLICIES = "sb3_emix/loss.py", "sb3_emix/policies.py"
 # (name, file, [(original text, its broken replacement), ...])
 BREAKS = [
     ("min -> max over target mixers", LOSS, [(".min(0).values", ".max(0).values")]),
-    ("sign of beta*E (frozen)", LOSS, [("return energy, self.beta * energy", "return energy, -self.beta * energy")]),
+    ("sign of beta*E (frozen)", LOSS, [("return energy, beta * energy", "return energy, -beta * energy")]),
     ("E = lse - lse' (sign of the energy)", LOSS, [("energy = lse_next - lse", "energy = lse - lse_next")]),
-    ("gamma dropped", LOSS, [("batch.rewards + self.gamma * (1.0", "batch.rewards + (1.0")]),
+    ("gamma dropped", LOSS, [("batch.rewards + settings.gamma * (1.0", "batch.rewards + (1.0")]),
     ("terminated ignored", LOSS, [("(1.0 - batch.terminated) * q_tot_next", "q_tot_next")]),
     ("s_t for s_t+1 in the target mixers", LOSS,
      [("mixer_targets(q_next, batch.state[:, 1:])", "mixer_targets(q_next, batch.state[:, :t])")]),
@@ -58,11 +58,11 @@ BREAKS = [
     ("target agent copy in update_targets a no-op", POLICIES,
      [("        self.agent_target.load_state_dict(self.agent.state_dict())\n        self.mixer_targets.copy_head_from(",
        "        self.mixer_targets.copy_head_from(")]),
-    ("GRU state not reset at an episode end", LOSS,
-     [("hidden = hidden.masked_fill(done_rows[:, None, None], 0.0)", "hidden = hidden")]),
+    ("GRU state not reset at an episode end", POLICIES,
+     [("return hidden.masked_fill(starts[:, None, None], 0.0), prev_actions", "return hidden, prev_actions")]),
     ("gradient clipping removed", LOSS,
-     [("clip_grad_norm_(self.policy.online_parameters, self.max_grad_norm)",
-       "clip_grad_norm_(self.policy.online_parameters, float('inf'))")]),
+     [("clip_grad_norm_(policy.online_parameters, settings.max_grad_norm)",
+       "clip_grad_norm_(policy.online_parameters, float('inf'))")]),
 ]  # fmt: skip
 
 

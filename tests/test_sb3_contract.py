@@ -314,6 +314,7 @@ def test_a_team_ends_terminated_only_when_every_agent_still_alive_has_terminated
         (lambda: mpe2_module("simple_spread").env(), TypeError, "aec_to_parallel"),
         (lambda: spread_env(continuous_actions=True), ValueError, "Discrete"),
         (lambda: __import__("gymnasium").make("CartPole-v1"), TypeError, "ParallelEnv"),
+        (lambda: "simple_spread_v3", TypeError, r"not a name \('simple_spread_v3'\): build the env first.*presets"),
     ],
 )
 def test_unusable_envs_get_a_clear_error(make, error, words):
@@ -369,6 +370,15 @@ def test_env_without_state_uses_concatenated_observations():
         (dict(buffer_size=0), "buffer_size must be >= 1"),
         (dict(batch_size=0), "batch_size must be >= 1"),
         (dict(buffer_size=16, batch_size=32), "batch_size=32 episodes.*buffer_size=16"),
+        (dict(learning_rate=-1), r"learning_rate must be > 0 .*got -1"),
+        (dict(gamma=1.5), r"gamma must be in \[0, 1\] \(the discount factor\), got 1.5"),
+        (dict(exploration_final_eps=2.0), r"exploration_final_eps must be in \[0, 1\]"),
+        (dict(exploration_initial_eps=-0.1), r"exploration_initial_eps must be in \[0, 1\]"),
+        (dict(exploration_steps=-5), "exploration_steps must be >= 0"),
+        (dict(target_update_interval=0), "target_update_interval must be >= 1"),
+        (dict(learning_starts=-1), "learning_starts must be >= 0"),
+        (dict(max_grad_norm=0), "max_grad_norm must be > 0"),
+        (dict(beta=float("nan")), "beta must be >= 0"),
     ],
 )
 def test_bad_settings_get_a_clear_error(kwargs, words):

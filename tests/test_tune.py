@@ -340,13 +340,11 @@ def grid_worker(url: str, out: Path, *args: str) -> subprocess.Popen:
 
 
 def load_learning():
-    import importlib.util
+    import importlib
 
-    spec = importlib.util.spec_from_file_location("learning", REPO / "benchmarks" / "learning.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    if str(REPO / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(REPO / "benchmarks"))  # the benchmark's modules import each other by name
+    return importlib.import_module("learning"), importlib.import_module("learning_grid")
 
 
 def test_two_grid_workers_run_every_cell_once_and_any_machine_writes_the_results(tmp_path):
@@ -374,7 +372,7 @@ def test_two_grid_workers_run_every_cell_once_and_any_machine_writes_the_results
 
 def test_a_cell_queued_twice_runs_once(tmp_path, monkeypatch):
     # Two workers that queue a missing cell at the same moment make two trials of it.
-    learning = load_learning()
+    learning, learning_grid = load_learning()
     url = f"sqlite:///{tmp_path / 'grid.db'}"
     specs = [learning.RunSpec("climbing", "QMIX", 0, 200, 100, 2, str(tmp_path))]
     study = learning.open_grid_study(url, "twice", specs, 2)
@@ -382,14 +380,14 @@ def test_a_cell_queued_twice_runs_once(tmp_path, monkeypatch):
         study.enqueue_trial(
             {"task": "climbing", "method": "QMIX", "seed": 0}, user_attrs={"cell": "climbing/QMIX/seed0"}
         )
-    learning.grid_worker(url, "twice", specs, 2, "test")
+    learning_grid.grid_worker(url, "twice", specs, 2, "test")
     trials = optuna.load_study(study_name="twice", storage=url).trials
     assert [t.state for t in trials] == [TrialState.COMPLETE, TrialState.FAIL]
     assert trials[1].user_attrs["duplicate_of"] == 0 and "rows" not in trials[1].user_attrs
 
 
 def test_a_grid_worker_with_another_grid_is_refused(tmp_path, capsys):
-    learning = load_learning()
+    learning, _ = load_learning()
     url = f"sqlite:///{tmp_path / 'grid.db'}"
     learning.open_grid_study(url, "g", [learning.RunSpec("climbing", "QMIX", 0, 200, 100, 2, str(tmp_path))], 2)
     argv = [*GRID[:-2], "--storage", url, "--study-name", "g", "--out", str(tmp_path), "--plot-only"]

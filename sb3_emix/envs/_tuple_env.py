@@ -20,7 +20,7 @@ def import_optional(module: str) -> None:
     try:
         importlib.import_module(module)
     except ImportError as e:
-        # sb3-emix is not on a package registry yet: the extras install from a clone (issue 10).
+        # sb3-emix is not on a package registry yet: the extras install from a clone.
         raise ImportError(
             f"{module} is not installed; install the env extras from a clone of the repository: "
             'pip install -e ".[envs]" (or the packages themselves: pip install lbforaging rware)'

@@ -1,0 +1,352 @@
+"""The learning benchmark's reports from its per-run CSVs: the combined CSV, plots and ``results.md``."""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from learning_runs import BENCH_METHODS, CSV_FIELDS, DIAGNOSTICS, format_cell, read_run_csv, run_csv_path
+
+T_975 = {
+    1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+    11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093,
+    20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060, 26: 2.056, 27: 2.052, 28: 2.048,
+    29: 2.045, 30: 2.042, 40: 2.021, 60: 2.000, 120: 1.980,
+}  # fmt: skip
+Z_975 = 1.960
+
+
+def t_quantile_975(df: int) -> float:
+    """
+    The 0.975 quantile of Student's t distribution, for two-sided 95% intervals.
+
+    :param df: degrees of freedom (at least 1)
+    :return: the quantile, accurate to about 1e-3
+    """
+    if df < 1:
+        raise ValueError(f"df must be at least 1, got {df}")
+    if df in T_975:
+        return T_975[df]
+    known = sorted(T_975)
+    upper = next((d for d in known if d > df), None)
+    if upper is None:
+        lower, hi_inv, hi_q = known[-1], 0.0, Z_975  # df = infinity is the normal quantile
+    else:
+        lower, hi_inv, hi_q = max(d for d in known if d < df), 1.0 / upper, T_975[upper]
+    lo_inv, lo_q = 1.0 / lower, T_975[lower]
+    weight = (1.0 / df - hi_inv) / (lo_inv - hi_inv)
+    return hi_q + weight * (lo_q - hi_q)
+
+
+def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
+    """
+    Mean and 95% confidence-interval half-width (t distribution, sample std) of ``values``.
+
+    :param values: one value per seed
+    :return: ``(mean, half_width)``; the half-width is NaN for fewer than two values
+    """
+    x = np.asarray(values, dtype=float)
+    if len(x) == 0:
+        return math.nan, math.nan
+    if len(x) < 2:
+        return float(x.mean()), math.nan
+    return float(x.mean()), t_quantile_975(len(x) - 1) * float(x.std(ddof=1)) / math.sqrt(len(x))
+
+
+def collect_rows(out_dir: Path, tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int]) -> list[dict]:
+    """
+    Rows of every complete run of ``tasks`` x ``methods`` x ``seeds`` found in ``out_dir``.
+
+    :param out_dir: the benchmark's output folder
+    :param tasks: preset names
+    :param methods: method names
+    :param seeds: seeds
+    :return: the rows, run after run
+    """
+    rows = []
+    for task in tasks:
+        for method in methods:
+            for seed in seeds:
+                path = run_csv_path(out_dir, task, method, seed)
+                if path.exists():
+                    rows.extend(read_run_csv(path))
+    return rows
+
+
+def write_combined_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
+    """
+    Write all runs' rows to one CSV.
+
+    :param rows: rows of :func:`collect_rows`
+    :param path: the CSV to write
+    """
+    with path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: format_cell(row[k]) for k in CSV_FIELDS})
+
+
+def curve(rows: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Mean over seeds of column ``key`` at each timestep, with its 95% CI half-width.
+
+    :param rows: rows of one task and method
+    :param key: the column
+    :return: timesteps, means and half-widths (NaN where fewer than two seeds have a value)
+    """
+    by_step: dict[int, list[float]] = {}
+    for row in rows:
+        if not math.isnan(row[key]):
+            by_step.setdefault(row["timesteps"], []).append(row[key])
+    steps = np.array(sorted(by_step), dtype=float)
+    stats = [mean_ci95(by_step[int(s)]) for s in steps]
+    return steps, np.array([m for m, _ in stats]), np.array([h for _, h in stats])
+
+
+def _plot_curves(ax: Any, rows: Sequence[dict[str, Any]], key: str, methods: Sequence[str]) -> None:
+    for method in methods:
+        method_rows = [r for r in rows if r["method"] == method]
+        steps, mean, half = curve(method_rows, key)
+        if not len(steps):
+            continue
+        n_seeds = len({r["seed"] for r in method_rows})
+        (line,) = ax.plot(steps, mean, marker="o", markersize=3, label=f"{method} (n={n_seeds})")
+        band = ~np.isnan(half)
+        if band.any():
+            ax.fill_between(steps[band], (mean - half)[band], (mean + half)[band], color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("joint env steps")
+    ax.grid(alpha=0.3)
+
+
+def plot_results(rows: Sequence[dict[str, Any]], out_dir: Path, tasks: Sequence[str], methods: Sequence[str]) -> None:
+    """
+    Write ``learning_<task>.png`` for every task with results, and ``energy_ratio.png``.
+
+    :param rows: rows of :func:`collect_rows`
+    :param out_dir: where the PNGs go
+    :param tasks: preset names, in plotting order
+    :param methods: method names, in legend order
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")  # no display on servers and CI
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in tasks if any(r["task"] == t for r in rows)]
+    for task in tasks:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        _plot_curves(ax, [r for r in rows if r["task"] == task], "eval_return_mean", methods)
+        ax.set_ylabel("greedy team return")
+        ax.set_title(f"{task}: mean over seeds, 95% t-interval")
+        ax.legend(loc="best")
+        fig.tight_layout()
+        fig.savefig(out_dir / f"learning_{task}.png", dpi=100)
+        plt.close(fig)
+
+    # Only methods with beta > 0 have an energy term.
+    energy_methods = [m for m in methods if BENCH_METHODS[m].get("beta", 0.0) > 0]
+    if not tasks or not energy_methods:
+        return
+    labels = {
+        "energy_ratio": "E = lse' - lse",
+        "surprise_to_reward": "mean|surprise term| / mean|r|",
+    }
+    fig, axes = plt.subplots(len(DIAGNOSTICS), len(tasks), figsize=(5.5 * len(tasks), 3.2 * len(DIAGNOSTICS)))
+    axes = np.asarray(axes).reshape(len(DIAGNOSTICS), len(tasks))
+    for col, task in enumerate(tasks):
+        for row_index, key in enumerate(DIAGNOSTICS):
+            ax = axes[row_index, col]
+            _plot_curves(ax, [r for r in rows if r["task"] == task], key, energy_methods)
+            ax.axhline(0.0, color="grey", lw=0.8)
+            ax.set_title(f"{task}: {labels[key]}", fontsize=9)
+            if key == "surprise_to_reward" and ax.lines[:-1]:
+                ax.set_yscale("log")  # a ratio of absolute values: positive, and spans decades
+            if ax.lines[:-1]:  # the last line is the zero line; short runs may have no gradient step
+                ax.legend(loc="best", fontsize=7)
+    fig.suptitle("Surprise-term diagnostics\n(mean over the updates between evaluations, then over seeds)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out_dir / "energy_ratio.png", dpi=100)
+    plt.close(fig)
+
+
+def diagnostics_table(rows: Sequence[dict[str, Any]], tasks: Sequence[str], methods: Sequence[str]) -> str:
+    """
+    A Markdown table of each diagnostic, averaged over a run's evaluations and then over seeds.
+
+    :param rows: rows of :func:`collect_rows`
+    :param tasks: preset names
+    :param methods: method names (those without an energy term are left out)
+    :return: the table (empty when no run has an energy term)
+    """
+    lines = [
+        "| task | method | " + " | ".join(DIAGNOSTICS) + " |",
+        "|---|---|" + "---:|" * len(DIAGNOSTICS),
+    ]
+    for task in tasks:
+        for method in methods:
+            cell_rows = [r for r in rows if r["task"] == task and r["method"] == method]
+            seeds = sorted({r["seed"] for r in cell_rows})
+            cells = []
+            for key in DIAGNOSTICS:
+                per_seed = [
+                    float(np.mean(values))
+                    for seed in seeds
+                    if (values := [r[key] for r in cell_rows if r["seed"] == seed and not math.isnan(r[key])])
+                ]
+                mean, half = mean_ci95(per_seed)
+                cells.append("" if math.isnan(mean) else f"{mean:.3g} ± {half:.2g}")
+            if any(cells):
+                lines.append(f"| {task} | {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def final_rows(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """
+    The last row (the end of training) of every run.
+
+    :param rows: rows of :func:`collect_rows`
+    :return: one row per (task, method, seed)
+    """
+    last: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for row in rows:
+        key = (row["task"], row["method"], row["seed"])
+        if key not in last or row["timesteps"] >= last[key]["timesteps"]:
+            last[key] = row
+    return list(last.values())
+
+
+def results_table(rows: Sequence[dict[str, Any]], tasks: Sequence[str], methods: Sequence[str]) -> str:
+    """
+    The Markdown table of final greedy returns: mean ± 95% CI half-width over seeds.
+
+    :param rows: rows of :func:`collect_rows`
+    :param tasks: preset names (table rows)
+    :param methods: method names (table columns)
+    :return: the table
+    """
+    finals = final_rows(rows)
+    lines = [
+        "| task | budget (steps) | " + " | ".join(methods) + " |",
+        "|---|---:|" + "---:|" * len(methods),
+    ]
+    for task in tasks:
+        task_finals = [r for r in finals if r["task"] == task]
+        if not task_finals:
+            continue
+        budgets = sorted({r["timesteps"] for r in task_finals})
+        cells = []
+        for method in methods:
+            values = [r["eval_return_mean"] for r in task_finals if r["method"] == method]
+            mean, half = mean_ci95(values)
+            if not values:
+                cells.append("—")
+            elif math.isnan(half):
+                cells.append(f"{mean:.2f} (n=1)")
+            else:
+                cells.append(f"{mean:.2f} ± {half:.2f} (n={len(values)})")
+        lines.append(f"| {task} | {' / '.join(f'{b:,}' for b in budgets)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_results_md(
+    rows: Sequence[dict[str, Any]],
+    path: Path,
+    tasks: Sequence[str],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    commands: Sequence[str],
+) -> str:
+    """
+    Write ``results.md`` and return its returns table.
+
+    :param rows: rows of :func:`collect_rows`
+    :param path: the Markdown file
+    :param tasks: preset names
+    :param methods: method names
+    :param seeds: seeds asked for
+    :param commands: the command lines that produced the runs
+    :return: the returns table (as in the file)
+    """
+    table = results_table(rows, tasks, methods)
+    finals = sorted(final_rows(rows), key=lambda r: (tasks.index(r["task"]), methods.index(r["method"]), r["seed"]))
+    settings = "\n".join(
+        f"- **{m}**: " + ", ".join(f"`{k}={v!r}`" for k, v in BENCH_METHODS[m].items()) for m in methods
+    )
+    lines = [
+        "# Learning benchmark",
+        "",
+        "Greedy (epsilon 0) team return at the end of training: mean ± 95% confidence-interval half-width",
+        "over seeds (Student's t, n - 1 degrees of freedom); n = number of seeds. Each method is the",
+        "task preset's settings (`sb3_emix.presets`) with:",
+        "",
+        settings,
+        "",
+        f"Seeds: {' '.join(map(str, seeds))}.",
+        "",
+        table,
+        "",
+        "Curves: `learning_<task>.png`; the surprise-term diagnostics: `energy_ratio.png`; all rows: `learning.csv`.",
+        "",
+        "Surprise-term diagnostics (docs/metrics.md), each averaged over a run's evaluations, then mean ± 95%",
+        "half-width over seeds:",
+        "",
+        diagnostics_table(rows, tasks, methods),
+        "",
+        "## Commands",
+        "",
+        "```",
+        *commands,
+        "```",
+        "",
+        "## Wall time per run",
+        "",
+        "Seconds from the start of the run to its last evaluation, on one torch thread, evaluations included.",
+        "",
+        "| task | method | seed | steps | final greedy return | wall time (s) |",
+        "|---|---|---:|---:|---:|---:|",
+        *(
+            f"| {r['task']} | {r['method']} | {r['seed']} | {r['timesteps']:,} | {r['eval_return_mean']:.3f} "
+            f"| {r['wall_time_s']:.1f} |"
+            for r in finals
+        ),
+        "",
+    ]
+    path.write_text("\n".join(lines))
+    return table
+
+
+def write_reports(
+    out_dir: Path,
+    tasks: Sequence[str],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    extra_commands: Sequence[str] = (),
+) -> bool:
+    """
+    Write ``learning.csv``, the plots and ``results.md`` from the complete per-run CSVs in ``out_dir``.
+
+    :param out_dir: the benchmark's output folder
+    :param tasks: preset names
+    :param methods: method names
+    :param seeds: seeds
+    :param extra_commands: command lines not in ``commands.txt`` (other machines' workers)
+    :return: whether there was any complete run to report
+    """
+    rows = collect_rows(out_dir, tasks, methods, seeds)
+    if not rows:
+        print(f"No complete runs in {out_dir} for these tasks, methods and seeds.")
+        return False
+    write_combined_csv(rows, out_dir / "learning.csv")
+    plot_results(rows, out_dir, tasks, methods)
+    commands_path = out_dir / "commands.txt"
+    commands = commands_path.read_text().splitlines() if commands_path.exists() else []
+    commands += [c for c in extra_commands if c not in commands]
+    table = write_results_md(rows, out_dir / "results.md", tasks, methods, seeds, commands)
+    print(table)
+    print(f"Written: {out_dir}/learning.csv, learning_<task>.png, energy_ratio.png, results.md")
+    return True

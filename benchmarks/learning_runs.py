@@ -1,0 +1,381 @@
+"""One run of the learning benchmark (a task, a method, a seed) and running many: the CSVs they write.
+
+The column meanings are in ``learning.py``'s docstring; ``learning.py`` is the command line.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import multiprocessing
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_emix import EMIX, make_team_vec_env
+from sb3_emix.policies import SURPRISE_UPDATES
+from sb3_emix.presets import METHODS, get_preset, make_env
+
+DEFAULT_TASKS = ("simple_spread", "lbf-8x8-2p-2f-coop", "rware-tiny-2ag")
+DEFAULT_OUT = "benchmarks/results/learning"
+CSV_FIELDS = (
+    "task",
+    "method",
+    "seed",
+    "timesteps",
+    "eval_return_mean",
+    "eval_return_std",
+    "energy_ratio",
+    "surprise_to_reward",
+    "wall_time_s",
+)
+# The surprise term's train/ diagnostics (docs/metrics.md), averaged between evaluations.
+DIAGNOSTICS = ("energy_ratio", "surprise_to_reward")
+# The paper's methods, EMIX under each reading of its surprise term (docs/algorithm.md), and overlap_learning.
+BENCH_METHODS: dict[str, dict[str, Any]] = {
+    **METHODS,
+    **{f"EMIX-{reading}": {**METHODS["EMIX"], "surprise_update": reading} for reading in SURPRISE_UPDATES},
+    # The learning-parity check of overlap_learning (docs/benchmarks.md): the same methods, steps overlapped.
+    **{f"{name}-overlap": {**METHODS[name], "overlap_learning": True} for name in ("EMIX", "QMIX")},
+}
+# Evaluation episodes come from seeds of their own, apart from the training env's.
+EVAL_SEED_OFFSET = 10_000
+# Two-sided 95% quantiles t_{0.975, df} of Student's t distribution. scipy is not a dependency;
+# between the listed degrees of freedom the quantile is interpolated linearly in 1 / df.
+T_975 = {
+    1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+    11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093,
+    20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060, 26: 2.056, 27: 2.052, 28: 2.048,
+    29: 2.045, 30: 2.042, 40: 2.021, 60: 2.000, 120: 1.980,
+}  # fmt: skip
+Z_975 = 1.960
+
+
+def t_quantile_975(df: int) -> float:
+    """
+    The 0.975 quantile of Student's t distribution, for two-sided 95% intervals.
+
+    :param df: degrees of freedom (at least 1)
+    :return: the quantile, accurate to about 1e-3
+    """
+    if df < 1:
+        raise ValueError(f"df must be at least 1, got {df}")
+    if df in T_975:
+        return T_975[df]
+    known = sorted(T_975)
+    upper = next((d for d in known if d > df), None)
+    if upper is None:
+        lower, hi_inv, hi_q = known[-1], 0.0, Z_975  # df = infinity is the normal quantile
+    else:
+        lower, hi_inv, hi_q = max(d for d in known if d < df), 1.0 / upper, T_975[upper]
+    lo_inv, lo_q = 1.0 / lower, T_975[lower]
+    weight = (1.0 / df - hi_inv) / (lo_inv - hi_inv)
+    return hi_q + weight * (lo_q - hi_q)
+
+
+def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
+    """
+    Mean and 95% confidence-interval half-width (t distribution, sample std) of ``values``.
+
+    :param values: one value per seed
+    :return: ``(mean, half_width)``; the half-width is NaN for fewer than two values
+    """
+    x = np.asarray(values, dtype=float)
+    if len(x) == 0:
+        return math.nan, math.nan
+    if len(x) < 2:
+        return float(x.mean()), math.nan
+    return float(x.mean()), t_quantile_975(len(x) - 1) * float(x.std(ddof=1)) / math.sqrt(len(x))
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """
+    One benchmark run: a method trained on a task with a seed.
+
+    :param task: preset name (:data:`sb3_emix.presets.PRESETS`)
+    :param method: key of :data:`BENCH_METHODS`
+    :param seed: random seed of the model and the training env
+    :param timesteps: joint env steps to train for
+    :param eval_every: joint env steps between greedy evaluations
+    :param eval_episodes: episodes per greedy evaluation
+    :param out_dir: the benchmark's output folder
+    """
+
+    task: str
+    method: str
+    seed: int
+    timesteps: int
+    eval_every: int
+    eval_episodes: int
+    out_dir: str
+
+    @property
+    def csv_path(self) -> Path:
+        """The run's CSV once it is complete."""
+        return run_csv_path(Path(self.out_dir), self.task, self.method, self.seed)
+
+    @property
+    def label(self) -> str:
+        """``task method seed N``, for progress lines."""
+        return f"{self.task} {self.method} seed {self.seed}"
+
+
+def run_csv_path(out_dir: Path, task: str, method: str, seed: int) -> Path:
+    """
+    Where the complete CSV of a run lives.
+
+    :param out_dir: the benchmark's output folder
+    :param task: preset name
+    :param method: method name
+    :param seed: seed
+    :return: ``out_dir/runs/<task>/<method>_seed<seed>.csv``
+    """
+    return out_dir / "runs" / task / f"{method}_seed{seed}.csv"
+
+
+def model_kwargs_for(task: str, method: str) -> dict[str, Any]:
+    """
+    The EMIX keyword arguments of ``method`` on ``task``: the preset's, overridden by the method's.
+
+    :param task: preset name
+    :param method: key of :data:`BENCH_METHODS`
+    :return: keyword arguments for :class:`~sb3_emix.EMIX`
+    """
+    return {**get_preset(task)["model_kwargs"], **BENCH_METHODS[method]}
+
+
+class LearningCurveCallback(BaseCallback):
+    """
+    Greedy evaluations every ``eval_every`` joint env steps and at the end, with the mean of each
+    of :data:`DIAGNOSTICS` over the gradient steps in between; stops training at ``total_timesteps``.
+
+    :param eval_env: a team VecEnv used for evaluations only
+    :param eval_every: joint env steps between evaluations
+    :param n_eval_episodes: episodes per evaluation
+    :param eval_seed: seed of the evaluation env before every evaluation
+    :param total_timesteps: the budget: training stops exactly there (episodes end at
+        different times, and an exact budget keeps every seed's curve on the same grid)
+    :param on_row: called after every evaluation with ``timesteps``, ``eval_return_mean``,
+        ``eval_return_std`` and the :data:`DIAGNOSTICS` (NaN when no gradient step recorded one)
+    """
+
+    def __init__(
+        self,
+        eval_env: Any,
+        eval_every: int,
+        n_eval_episodes: int,
+        eval_seed: int,
+        total_timesteps: int,
+        on_row: Callable[[dict[str, Any]], None],
+    ) -> None:
+        super().__init__()
+        self.eval_env = eval_env
+        self.eval_every = eval_every
+        self.n_eval_episodes = n_eval_episodes
+        self.eval_seed = eval_seed
+        self.total_timesteps = total_timesteps
+        self.on_row = on_row
+        self._diagnostics: dict[str, list[float]] = {key: [] for key in DIAGNOSTICS}
+        self._seen_updates = 0
+        self._next_eval = 0
+
+    def _read_energy(self) -> None:
+        # EMIX.train records train/<diagnostic> (the mean over its gradient steps) in the
+        # logger; the update counter tells a fresh value from one already read. learn() is
+        # called with log_interval=None so the logger is never dumped, which would clear it.
+        n_updates = self.model._n_updates
+        if n_updates > self._seen_updates:
+            for key, values in self._diagnostics.items():
+                value = self.model.logger.name_to_value.pop(f"train/{key}", None)
+                if value is not None:
+                    values.append(float(value))
+        self._seen_updates = n_updates
+
+    def _evaluate(self) -> None:
+        self._read_energy()
+        self.eval_env.seed(self.eval_seed)
+        mean, std = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True)
+        diagnostics = {key: float(np.mean(values)) if values else math.nan for key, values in self._diagnostics.items()}
+        self._diagnostics = {key: [] for key in DIAGNOSTICS}
+        self.on_row(
+            {
+                "timesteps": self.num_timesteps,
+                "eval_return_mean": float(mean),
+                "eval_return_std": float(std),
+                **diagnostics,
+            }
+        )
+        self._next_eval = (self.num_timesteps // self.eval_every + 1) * self.eval_every
+
+    def _on_training_start(self) -> None:
+        self._evaluate()  # the untrained policy, at step 0
+
+    def _on_rollout_start(self) -> None:
+        # A rollout starts right after the previous train(): the place to read its energy.
+        self._read_energy()
+
+    def _on_step(self) -> bool:
+        done = self.num_timesteps >= self.total_timesteps
+        if done or self.num_timesteps >= self._next_eval:
+            self._evaluate()
+        return not done
+
+
+def format_cell(value: Any) -> Any:
+    """
+    A CSV cell: floats to 6 significant digits, NaN as empty.
+
+    :param value: the value
+    :return: what the CSV writer gets
+    """
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6g}"
+    return value
+
+
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """
+    Train one method on one task and write its learning curve CSV (the worker of :func:`run_all`).
+
+    :param spec: the run
+    :return: the final row of the run's CSV
+    """
+    # Tiny networks: one thread is fastest and lets --jobs runs share the cores without contention.
+    th.set_num_threads(1)
+
+    start = time.perf_counter()
+    team_kwargs = get_preset(spec.task)["team_kwargs"]
+    env = make_team_vec_env(make_env(spec.task), **team_kwargs)
+    model = EMIX("MlpPolicy", env, seed=spec.seed, device="cpu", verbose=0, **model_kwargs_for(spec.task, spec.method))
+    eval_env = make_team_vec_env(make_env(spec.task), **team_kwargs)
+
+    final_path = spec.csv_path
+    final_path.parent.mkdir(parents=True, exist_ok=True)
+    part_path = final_path.with_suffix(".csv.part")
+    rows: list[dict[str, Any]] = []
+    with part_path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+
+        def on_row(values: dict[str, Any]) -> None:
+            # wall time counts from before the model was built: setup is part of a run's cost.
+            values["wall_time_s"] = time.perf_counter() - start
+            row = {"task": spec.task, "method": spec.method, "seed": spec.seed, **values}
+            rows.append(row)
+            writer.writerow({k: format_cell(v) for k, v in row.items()})
+            file.flush()
+            print(
+                f"  {spec.label}: {row['timesteps']:>9,} steps  greedy return {row['eval_return_mean']:9.3f}  "
+                f"({row['wall_time_s']:.0f} s)",
+                flush=True,
+            )
+
+        callback = LearningCurveCallback(
+            eval_env, spec.eval_every, spec.eval_episodes, spec.seed + EVAL_SEED_OFFSET, spec.timesteps, on_row
+        )
+        model.learn(spec.timesteps, callback=callback, log_interval=None)
+    model.env.close()
+    eval_env.close()
+    if rows[-1]["timesteps"] != spec.timesteps:
+        raise RuntimeError(f"{spec.label} stopped at {rows[-1]['timesteps']} steps, not {spec.timesteps}")
+    part_path.replace(final_path)
+    return rows[-1]
+
+
+def read_run_csv(path: Path) -> list[dict[str, Any]]:
+    """
+    The rows of a per-run CSV, with numbers parsed (an empty or missing diagnostic is NaN).
+
+    :param path: the CSV
+    :return: its rows
+    """
+    rows = []
+    with path.open(newline="") as file:
+        for row in csv.DictReader(file):
+            rows.append(
+                {
+                    "task": row["task"],
+                    "method": row["method"],
+                    "seed": int(row["seed"]),
+                    "timesteps": int(row["timesteps"]),
+                    **{
+                        k: float(row[k]) if row.get(k) else math.nan
+                        for k in ("eval_return_mean", "eval_return_std", *DIAGNOSTICS, "wall_time_s")
+                    },
+                }
+            )
+    return rows
+
+
+def is_complete(spec: RunSpec) -> bool:
+    """
+    Whether ``spec`` has a complete CSV with its budget (what ``--resume`` skips).
+
+    :param spec: the run
+    :return: ``True`` when the CSV exists and ends at ``spec.timesteps``
+    """
+    if not spec.csv_path.exists():
+        return False
+    try:
+        rows = read_run_csv(spec.csv_path)
+    except (OSError, KeyError, ValueError):
+        return False
+    return bool(rows) and rows[-1]["timesteps"] == spec.timesteps
+
+
+def _ignore_sigint() -> None:
+    # Ctrl-C reaches every process of the terminal's group. A worker that died of it between two
+    # runs would leave ProcessPoolExecutor waiting for it (it can hang on shutdown), so the
+    # workers ignore it and the parent, which gets it too, terminates them.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def run_all(specs: Sequence[RunSpec], jobs: int) -> list[tuple[RunSpec, str]]:
+    """
+    Run ``specs`` in ``jobs`` worker processes (spawned, one fresh process per run).
+
+    :param specs: the runs
+    :param jobs: number of worker processes
+    :return: the runs that failed, each with its error
+    """
+    failures: list[tuple[RunSpec, str]] = []
+    # A fresh process per run frees its replay buffer and leaves no torch state to the next.
+    extra = {"max_tasks_per_child": 1} if sys.version_info >= (3, 11) else {}
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_ignore_sigint, **extra) as pool:
+        futures: dict[Future, RunSpec] = {pool.submit(run_one, spec): spec for spec in specs}
+        try:
+            for done, future in enumerate(as_completed(futures), start=1):
+                spec = futures[future]
+                try:
+                    final = future.result()
+                except Exception as error:  # one failed run must not lose the others
+                    message = "".join(traceback.format_exception_only(type(error), error)).strip()
+                    failures.append((spec, message))
+                    print(f"[{done}/{len(specs)}] {spec.label}: FAILED: {message}", flush=True)
+                    continue
+                print(
+                    f"[{done}/{len(specs)}] {spec.label}: final greedy return {final['eval_return_mean']:.3f} "
+                    f"in {final['wall_time_s']:.0f} s",
+                    flush=True,
+                )
+        except KeyboardInterrupt:
+            # The workers ignore Ctrl-C (see _ignore_sigint): end them here, every one at once, so
+            # no queued run starts after the interrupt. Their .csv.part files are not complete runs.
+            for process in multiprocessing.active_children():
+                process.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    return failures
