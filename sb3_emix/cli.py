@@ -406,6 +406,11 @@ def tune(args: argparse.Namespace) -> int:
         + ", ".join(f"{n} {state.name.lower()}" for state, n in counts.items() if n)
         + f"; reports in {output}"
     )
+    finished = counts[TrialState.COMPLETE] + counts[TrialState.PRUNED]
+    if finished < args.n_trials:
+        running = counts[TrialState.RUNNING]
+        why = f"{running} still running in other workers" if running else "its timeout or failed trials ended it"
+        print(f"The study has {finished} of its {args.n_trials} trials ({why}): run the same command again.")
     if counts[TrialState.COMPLETE]:
         best = study.best_trial
         print(f"Best trial {best.number}: greedy team return {best.value:.4g} with {best.params}")

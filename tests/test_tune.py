@@ -122,6 +122,44 @@ def test_a_worker_killed_mid_trial_leaves_the_study_usable_and_its_trial_retried
     assert len(finished(study)) == 2
 
 
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+def test_a_worker_killed_and_restarted_at_once_leaves_the_study_complete_without_a_third_run(tmp_path):
+    # Two workers start together; one is killed mid-trial and started again at once with the same
+    # command. Its dead trial goes stale only 2 heartbeats (60 s) after its last one, later than the
+    # other trials finish (seconds each): the two live workers must still finish the study.
+    url, heartbeat, n_trials = f"sqlite:///{tmp_path / 'study.db'}", 30, 4
+    longer = ["--timesteps", "600", "--n-evaluations", "3", "--heartbeat-interval", str(heartbeat)]
+    command = ["--n-trials", str(n_trials), "--storage", url, "--study-name", "again", *longer]
+    workers = [tune_worker(*command, "--output", str(tmp_path / name)) for name in ("a", "b")]
+    storage = open_storage(url)
+    deadline, victim_trial = time.monotonic() + 300, None
+    while victim_trial is None:
+        assert all(w.poll() is None for w in workers) and time.monotonic() < deadline
+        time.sleep(0.1)
+        try:
+            trials = optuna.load_study(study_name="again", storage=storage).get_trials(states=(TrialState.RUNNING,))
+        except KeyError:
+            continue
+        victim_trial = next((t for t in trials if t.intermediate_values), None)
+    host = victim_trial.user_attrs["host"]
+    victim = next(w for w in workers if host.endswith(f":{w.pid}"))
+    victim.send_signal(signal.SIGKILL)
+    victim.communicate()
+    restarted = tune_worker(*command, "--output", str(tmp_path / "restarted"))
+    for worker in [w for w in workers if w is not victim] + [restarted]:
+        output, _ = worker.communicate(timeout=600)
+        assert worker.returncode == 0, output
+    study = optuna.load_study(study_name="again", storage=url)
+    complete = study.get_trials(states=(TrialState.COMPLETE,))
+    assert len(complete) == n_trials, [(t.number, t.state) for t in study.trials]
+    assert not study.get_trials(states=(TrialState.RUNNING, TrialState.WAITING))
+    assert len({json.dumps(t.params, sort_keys=True) for t in complete}) == n_trials  # none run twice
+    assert study.trials[victim_trial.number].state == TrialState.FAIL
+    retried = optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number
+    assert [t.params for t in complete if retried(t) == victim_trial.number] == [victim_trial.params]
+    assert f"the best of {n_trials} complete" in (tmp_path / "restarted" / "best_preset.json").read_text()
+
+
 def test_a_resumed_study_continues_its_trial_count(tmp_path):
     kwargs = dict(output=tmp_path, study_name="resume", seed=3, **TINY_KWARGS)
     study = optimize("climbing", n_trials=2, **kwargs)

@@ -168,6 +168,33 @@ class _StopAtNTrials:
             study.stop()
 
 
+def retry_dead_trials(study: optuna.Study, n_trials: int, heartbeat_interval: int) -> bool:
+    """
+    While the study is short of ``n_trials`` finished trials because some are still running,
+    wait until each of those either goes stale (its worker died: it is failed, and the storage
+    queues a retry with the same parameters) or shows a live worker (still running after a whole
+    grace period without going stale: its worker beats, and finishes it).
+
+    :param study: the study
+    :param n_trials: trials the study should have
+    :param heartbeat_interval: the storage's seconds between heartbeats (stale after two)
+    :return: whether a retry is queued for this worker (or another) to run
+    """
+    deadline = time.monotonic() + 3 * heartbeat_interval + 1
+    while True:
+        done = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
+        running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+        if done >= n_trials or not running:
+            return False
+        with quiet_experimental():
+            optuna.storages.fail_stale_trials(study)
+        if study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(min(1.0, heartbeat_interval / 2))
+
+
 def _make_sampler(name: str, space: SearchSpace, seed: int) -> optuna.samplers.BaseSampler:
     # Workers that start together must not propose the same settings: each mixes its process and
     # host into the seed (a trial's training is seeded by the study's seed all the same).
@@ -321,19 +348,28 @@ def optimize(
     # A trial of a worker that died before this one started is retried now, not after a trial.
     with quiet_experimental():
         optuna.storages.fail_stale_trials(study)
-    remaining = n_trials - counted_trials(study)
-    if remaining > 0:
-        run = TrialRun(n_trials, timesteps, n_evaluations, eval_episodes, seed, device)
-        with quiet_experimental():
-            study.optimize(
-                _Objective(preset, method, space, run),
-                n_trials=remaining,
-                timeout=timeout,
-                n_jobs=n_jobs,
-                catch=(*TRIAL_ERRORS, _StudyFull),
-                callbacks=[_StopAtNTrials(n_trials)],
-                gc_after_trial=True,
-                show_progress_bar=show_progress_bar,
-            )
+    run = TrialRun(n_trials, timesteps, n_evaluations, eval_episodes, seed, device)
+    objective = _Objective(preset, method, space, run)
+    while True:
+        remaining = n_trials - counted_trials(study)
+        left = None if timeout is None else timeout - (time.perf_counter() - start)
+        if left is not None and left <= 0:
+            break
+        if remaining > 0:
+            with quiet_experimental():
+                study.optimize(
+                    objective,
+                    n_trials=remaining,
+                    timeout=left,
+                    n_jobs=n_jobs,
+                    catch=(*TRIAL_ERRORS, _StudyFull),
+                    callbacks=[_StopAtNTrials(n_trials)],
+                    gc_after_trial=True,
+                    show_progress_bar=show_progress_bar,
+                )
+        # A dead worker's trial counts as running until its heartbeat goes stale: wait for that,
+        # then run the retry the storage queues (or leave it to a live worker that takes it first).
+        if not retry_dead_trials(study, n_trials, heartbeat_interval):
+            break
     write_reports(study, out_dir, wall_time_s=time.perf_counter() - start, storage_url=shown_url(url))
     return study
