@@ -28,10 +28,12 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_emix.compare import compare, comparison_table, plot_comparison, scores_from_run_folders
 from sb3_emix.emix import DEFAULT_LOG_INTERVAL, EMIX
 from sb3_emix.envs.mpe import mpe2_module_name
 from sb3_emix.policies import MIXERS, REMOVED_SURPRISE_UPDATES, SURPRISE_UPDATES, removed_reading_message
 from sb3_emix.presets import DEFAULT_TIMESTEPS, METHODS, PRESETS, get_preset, load_preset_file, make_env, method_name
+from sb3_emix.record import RecordError, record
 from sb3_emix.vec_env import make_team_vec_env, team_env_settings
 
 DEFAULT_PRESET = "simple_spread"
@@ -240,11 +242,14 @@ def train(args: argparse.Namespace) -> int:
         settings_source = f"preset {preset_name}" if preset else "EMIX defaults (no --preset)"
     print(f"Settings: {settings_source}" + (f"; overrides {overrides}" if overrides else ""))
     team_kwargs = dict(preset["team_kwargs"]) if preset else {}
-    if args.overlap_learning and get_device(args.device).type != "cpu":
+    on_cpu = get_device(args.device).type == "cpu"
+    if args.overlap_learning and not on_cpu:
         raise CLIError(
             f"--overlap-learning needs --device cpu (got {args.device!r}): its learner process shares CPU memory"
         )
-    run_kwargs = {"seed": args.seed, "device": args.device, "overlap_learning": args.overlap_learning}
+    # The main job is guarded, so the learner process may start: on by default where a second core can take it.
+    overlap = args.overlap_learning if args.overlap_learning is not None else on_cpu and (os.cpu_count() or 1) >= 2
+    run_kwargs = {"seed": args.seed, "device": args.device, "overlap_learning": overlap}
     model_settings = _model_settings({**model_kwargs, **run_kwargs, "verbose": 1})
     method = method_name(model_settings)
     out_dir = Path(args.output or f"runs/emix_{_run_name(args)}_seed{args.seed}")
@@ -292,6 +297,7 @@ def train(args: argparse.Namespace) -> int:
     eval_env.close()
 
     plot_learning_curve(out_dir, untrained[0], title=f"{method} on {_run_name(args)} (seed {args.seed})")
+    gif = None if args.no_gif else _record_run(model, spec, env_kwargs, out_dir, args.seed)
     wall_time = time.perf_counter() - start
     summary = {
         "preset": preset_name,
@@ -307,6 +313,8 @@ def train(args: argparse.Namespace) -> int:
         "trained_return_mean": trained[0],
         "trained_return_std": trained[1],
         "n_updates": model._n_updates,
+        "overlap_learning": overlap,
+        "gif": None if gif is None else gif.name,
         "settings": _jsonable(
             {
                 "env_kwargs": env_kwargs,
@@ -332,6 +340,88 @@ def train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _record_run(model: EMIX, spec: str, env_kwargs: dict[str, Any], out_dir: Path, seed: int) -> Path | None:
+    """
+    One greedy episode of the trained model as ``policy_episode0_return<R>.gif`` in the run
+    folder, when the env can render ``rgb_array`` frames; otherwise a line that says why not.
+
+    :return: the GIF's path, or ``None``
+    """
+    probe = _build_env(spec, env_kwargs)
+    modes = probe.metadata.get("render_modes", [])
+    probe.close()
+    if "rgb_array" not in modes:
+        print(f"No GIF of the policy: the env has no rgb_array render mode (render_modes {modes}).")
+        return None
+    try:
+        recordings = record(model, _build_env(spec, {**env_kwargs, "render_mode": "rgb_array"}), out_dir / "policy")
+    except (CLIError, RecordError) as error:
+        print(f"No GIF of the policy: {error}")
+        return None
+    print(f"Recorded a greedy episode: {recordings[0].paths[0]}")
+    return recordings[0].paths[0]
+
+
+def record_command(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix record``: greedy episodes of a saved model as GIF (and MP4 with imageio-ffmpeg).
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    th.set_num_threads(args.threads)
+    model = _load_model(args, env=None)
+    _, spec, env_kwargs = _resolve_env(args)
+    try:
+        env = make_env(spec, {**env_kwargs, "render_mode": "rgb_array"})
+    except TypeError as error:
+        raise CLIError(f"{spec!r} takes no render_mode, so it cannot be recorded ({error})") from error
+    except (ImportError, AttributeError, ValueError) as error:
+        raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
+    stem = Path(args.output) / Path(args.model).stem
+    try:
+        recordings = record(model, env, stem, n_episodes=args.episodes, seed=args.seed, fps=args.fps)
+    except RecordError as error:
+        raise CLIError(f"cannot record {spec!r}: {error}") from error
+    for recording in recordings:
+        files = ", ".join(str(p) for p in recording.paths)
+        print(f"Team return {recording.team_return:.3f} over {recording.n_frames} steps: {files}")
+    return 0
+
+
+def compare_command(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix compare``: IQM, probability of improvement and performance profiles of run folders.
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    try:
+        scores, task = scores_from_run_folders(args.runs)
+        baseline = args.baseline or next(iter(scores))
+        result = compare(scores, baseline, task=task)
+    except (ImportError, ValueError) as error:
+        raise CLIError(str(error)) from error
+    print(comparison_table(result))
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"Figure: {plot_comparison(scores, result, out / 'comparison.png')}")
+    return 0
+
+
+def _load_model(args: argparse.Namespace, env: Any) -> EMIX:
+    """The model of ``args.model``, with a message for a missing or unreadable file."""
+    path = Path(args.model)
+    if not path.exists() and not path.with_suffix(".zip").exists():
+        raise CLIError(f"no model file {args.model!r}")
+    try:
+        return EMIX.load(path, env=env, device=args.device)
+    except ValueError as error:
+        # A corrupt file is the file's fault; only a mismatch with the env is helped by naming it.
+        hint = " (pass the model's --preset or --env)" if "different env" in str(error) else ""
+        raise CLIError(f"{error}{hint}") from error
+
+
 def evaluate(args: argparse.Namespace) -> int:
     """
     ``sb3-emix evaluate``: greedy team return of a saved model.
@@ -340,16 +430,10 @@ def evaluate(args: argparse.Namespace) -> int:
     :return: exit status
     """
     th.set_num_threads(args.threads)
-    path = Path(args.model)
-    if not path.exists() and not path.with_suffix(".zip").exists():
-        raise CLIError(f"no model file {args.model!r}")
     _, spec, env_kwargs = _resolve_env(args)
-    try:
-        # load() rebuilds the team env as it was for training (reward aggregation, black death)
-        # and says which sizes differ when the env is not the one the model was trained on.
-        model = EMIX.load(path, env=_build_env(spec, env_kwargs), device=args.device)
-    except ValueError as error:
-        raise CLIError(f"{error} (pass the model's --preset or --env)") from error
+    # load() rebuilds the team env as it was for training (reward aggregation, black death) and
+    # says which sizes differ when the env is not the one the model was trained on.
+    model = _load_model(args, env=_build_env(spec, env_kwargs))
     env = model.get_env()
     mean, std = _evaluate(model, env, args.episodes, args.seed)
     env.close()
@@ -516,9 +600,13 @@ def build_parser() -> argparse.ArgumentParser:
     train_parser.add_argument("--num-cpus", type=int, default=0, help="worker processes for the copies (default 0)")
     train_parser.add_argument(
         "--overlap-learning",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         help="take the gradient steps in a second process while the env runs, acting one round behind "
-        "(CPU only; docs/algorithm.md, 'Overlapped learning')",
+        "(CPU only; docs/algorithm.md, 'Overlapped learning'); default: on for --device cpu with 2 or more "
+        "cores, off otherwise",
+    )
+    train_parser.add_argument(
+        "--no-gif", action="store_true", help="do not record a greedy episode as policy_*.gif in the run folder"
     )
     train_parser.add_argument("--output", help="run folder (default runs/emix_<preset>_seed<seed>)")
     train_parser.add_argument(
@@ -600,6 +688,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds between a trial's heartbeats; one silent for twice this is retried (default 60)",
     )
     tune_parser.set_defaults(func=tune)
+
+    record_parser = commands.add_parser(
+        "record",
+        help="greedy episodes of a saved model as GIF (and MP4)",
+        description="Render greedy episodes of a saved model (the env's rgb_array frames) to GIF, and to MP4 "
+        "where imageio-ffmpeg is installed; each file's name holds the episode's team return.",
+    )
+    record_parser.add_argument("model", help="path of the saved model (.zip)")
+    _add_env_options(record_parser)
+    record_parser.add_argument("--episodes", type=_positive_int, default=3, help="episodes (default 3)")
+    record_parser.add_argument("--fps", type=_positive_int, default=10, help="frames per second (default 10)")
+    record_parser.add_argument("--output", default="videos", help="folder for the files (default videos)")
+    record_parser.set_defaults(func=record_command)
+
+    compare_parser = commands.add_parser(
+        "compare",
+        help="compare run folders with rliable (IQM, probability of improvement, profiles)",
+        description="Group sb3-emix train run folders by method and compare their final greedy returns: "
+        "interquartile mean with stratified-bootstrap 95% intervals, probability of improvement over a "
+        'baseline, performance profiles (rliable; pip install -e ".[compare]"). One task at a time.',
+    )
+    compare_parser.add_argument("runs", nargs="+", help="run folders of sb3-emix train (one task)")
+    compare_parser.add_argument("--baseline", help="method to compare against (default: the first run's)")
+    compare_parser.add_argument("--output", default=".", help="folder for comparison.png (default .)")
+    compare_parser.set_defaults(func=compare_command)
 
     presets_parser = commands.add_parser("presets", help="list the task presets")
     presets_parser.set_defaults(func=list_presets)

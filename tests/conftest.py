@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import torch as th
 from toy_env import ToyEnv
@@ -7,6 +9,8 @@ from toy_env import ToyEnv
 from sb3_emix import EMIX
 from sb3_emix.envs import simple_spread
 
+# Rendering (sb3-emix record) without a screen: pygame draws offscreen.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 # Tiny networks on two cores: one thread is many times faster and keeps runs repeatable.
 th.set_num_threads(1)
 

@@ -282,3 +282,16 @@ def test_overlap_learning_off_the_cpu_is_refused_before_anything_runs(tmp_path, 
     assert main([*argv, "--output", str(tmp_path / "run")]) == 2
     assert "--overlap-learning needs --device cpu" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    "flag, cores, expected", [(None, 2, True), (None, 1, False), ("--no-overlap-learning", 2, False)]
+)
+def test_the_main_job_overlaps_learning_by_default_on_a_cpu_with_two_cores(
+    tmp_path, monkeypatch, flag, cores, expected
+):
+    monkeypatch.setattr(cli.os, "cpu_count", lambda: cores)
+    argv = ["train", "--preset", "climbing", "--timesteps", "40", "--eval-episodes", "1", "--output", str(tmp_path)]
+    assert main(argv + ([flag] if flag else [])) == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["overlap_learning"] is expected
+    assert EMIX.load(tmp_path / "model.zip").overlap_learning is expected

@@ -1,0 +1,108 @@
+"""Watching a policy (``sb3-emix record``, the main job's GIF) and comparing runs with rliable."""
+
+from __future__ import annotations
+
+import json
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from conftest import spread_env
+from toy_env import ToyEnv
+
+from sb3_emix import EMIX
+from sb3_emix.cli import main
+from sb3_emix.compare import compare, comparison_table, scores_from_run_folders
+from sb3_emix.record import RecordError, record
+
+
+def spread_model(tmp_path):
+    model = EMIX("MlpPolicy", spread_env(max_cycles=6), seed=0, device="cpu")
+    model.save(tmp_path / "model.zip")
+    return model
+
+
+def test_a_recording_has_one_readable_frame_per_step_and_the_return_in_its_name(tmp_path):
+    model = spread_model(tmp_path)
+    recordings = record(model, spread_env(max_cycles=6, render_mode="rgb_array"), tmp_path / "out" / "m", n_episodes=2)
+    assert len(recordings) == 2
+    for i, recording in enumerate(recordings):
+        gif = recording.paths[0]
+        assert gif.name == f"m_episode{i}_return{recording.team_return:.2f}.gif" and gif.is_file()
+        frames = iio.imread(gif)
+        assert frames.shape[0] == recording.n_frames == 6 and frames.shape[-1] == 3
+    assert recordings[0].team_return != recordings[1].team_return  # two different episodes
+
+
+def test_an_env_without_rgb_array_gets_a_one_line_message(tmp_path):
+    model = EMIX("MlpPolicy", ToyEnv(), seed=0, device="cpu")
+    with pytest.raises(RecordError, match="render_mode=None.*'rgb_array'"):
+        record(model, ToyEnv(), tmp_path / "m")
+    model.save(tmp_path / "toy.zip")
+    assert main(["record", str(tmp_path / "toy.zip"), "--preset", "climbing", "--output", str(tmp_path)]) == 2
+    assert not list(tmp_path.glob("*.gif"))
+
+
+def test_record_command_writes_the_episodes(tmp_path, capsys):
+    spread_model(tmp_path)
+    argv = ["record", str(tmp_path / "model.zip"), "--env", "sb3_emix.envs:simple_spread"]
+    env_kwargs = '{"N": 3, "local_ratio": 0.0, "max_cycles": 4, "continuous_actions": false}'
+    assert main([*argv, "--env-kwargs", env_kwargs, "--episodes", "2", "--output", str(tmp_path / "v")]) == 0
+    gifs = sorted((tmp_path / "v").glob("model_episode*_return*.gif"))
+    assert len(gifs) == 2 and all(iio.imread(g).shape[0] == 4 for g in gifs)
+    assert "over 4 steps" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("no_gif", [False, True])
+def test_the_main_job_writes_a_gif_of_the_trained_policy_unless_told_not_to(tmp_path, no_gif):
+    env_kwargs = '{"N": 3, "local_ratio": 0.0, "max_cycles": 5, "continuous_actions": false}'
+    argv = ["train", "--env", "sb3_emix.envs:simple_spread", "--env-kwargs", env_kwargs, "--timesteps", "50"]
+    argv += ["--eval-episodes", "1", "--no-overlap-learning", "--output", str(tmp_path)]
+    assert main(argv + (["--no-gif"] if no_gif else [])) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    gifs = list(tmp_path.glob("policy_episode0_return*.gif"))
+    if no_gif:
+        assert not gifs and summary["gif"] is None
+    else:
+        assert [g.name for g in gifs] == [summary["gif"]] and iio.imread(gifs[0]).shape[0] == 5
+
+
+def run_folder(tmp_path, name: str, method: str, value: float, preset: str = "climbing"):
+    folder = tmp_path / name
+    folder.mkdir()
+    summary = {"method": method, "trained_return_mean": value, "preset": preset}
+    (folder / "summary.json").write_text(json.dumps(summary))
+    return folder
+
+
+def test_compare_gives_iqm_intervals_and_the_probability_of_improvement():
+    better = [5.0, 6.0, 7.0, 8.0, 9.0]
+    worse = [0.0, 1.0, 2.0, 3.0, 4.0]
+    result = compare({"QMIX": worse, "EMIX": better}, baseline="QMIX", task="t", reps=500)
+    estimate, low, high = result["iqm"]["EMIX"]
+    # IQM of five values: the mean of the middle ones (rliable trims a quarter on each side).
+    assert estimate == pytest.approx(np.mean([6.0, 7.0, 8.0]), abs=0.5) and low <= estimate <= high
+    assert result["improvement"]["EMIX"][0] == pytest.approx(1.0)  # every EMIX run beats every QMIX run
+    assert "QMIX" not in result["improvement"]
+    assert "| EMIX | 5 |" in comparison_table(result)
+    with pytest.raises(ValueError, match="baseline 'VDN' is not among"):
+        compare({"QMIX": worse}, baseline="VDN")
+
+
+def test_compare_command_groups_run_folders_by_method_and_writes_one_figure(tmp_path, capsys):
+    folders = [run_folder(tmp_path, f"q{i}", "QMIX", v) for i, v in enumerate([5.0, 7.0, 5.0])]
+    folders += [run_folder(tmp_path, f"e{i}", "EMIX", v) for i, v in enumerate([7.0, 11.0, 7.0])]
+    assert main(["compare", *map(str, folders), "--baseline", "QMIX", "--output", str(tmp_path / "c")]) == 0
+    assert (tmp_path / "c" / "comparison.png").stat().st_size > 0
+    out = capsys.readouterr().out
+    assert "| EMIX | 3 |" in out and "(baseline)" in out
+    assert scores_from_run_folders(folders)[0] == {"QMIX": [5.0, 7.0, 5.0], "EMIX": [7.0, 11.0, 7.0]}
+
+
+def test_compare_refuses_folders_that_are_not_runs_or_mix_tasks(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["compare", str(tmp_path / "empty")]) == 2
+    assert "has no summary.json" in capsys.readouterr().err
+    mixed = [run_folder(tmp_path, "a", "QMIX", 1.0), run_folder(tmp_path, "b", "QMIX", 2.0, preset="penalty")]
+    with pytest.raises(ValueError, match="different tasks"):
+        scores_from_run_folders(mixed)
