@@ -303,6 +303,21 @@ def test_optimization_history_and_importances_need_complete_trials(tmp_path):
     assert not (tmp_path / "param_importances.png").exists()
 
 
+def test_the_optimization_history_has_whole_trial_numbers_on_its_axis(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    ticks, save = {}, Figure.savefig
+
+    def recording_savefig(fig, path, *args, **kwargs):
+        fig.canvas.draw()
+        ticks[Path(path).name] = [t for t in fig.axes[0].get_xticks() if fig.axes[0].get_xlim()[0] <= t]
+        return save(fig, path, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", recording_savefig)
+    optimize("climbing", n_trials=2, output=tmp_path, **TINY_KWARGS)
+    assert ticks["optimization_history.png"] and all(float(t).is_integer() for t in ticks["optimization_history.png"])
+
+
 def test_search_space_overrides_drop_fix_and_replace_entries():
     space = make_search_space("EMIX", {"beta": None, "gamma": 0.95, "batch_size": [8, 16], "n_target_mixers": 3})
     assert "beta" not in space.distributions and "n_target_mixers" not in space.distributions

@@ -68,6 +68,7 @@ def write_reports(
 
     matplotlib.use("Agg")  # no display on servers and CI
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
     from optuna.visualization import matplotlib as optuna_plots
 
     out_dir = Path(out_dir)
@@ -105,6 +106,9 @@ def write_reports(
             for warning in caught:
                 # Said once, beside the plot it concerns (PED-ANOVA on few trials: "importances will be equal").
                 print(f"sb3-emix tune: {name}: {warning.message}")
+            if name in ("optimization_history.png", "intermediate_values.png"):
+                # Trial numbers and joint env steps are whole numbers: no 1.5 on the axis.
+                ax.xaxis.set_major_locator(MaxNLocator(integer=True))
             ax.figure.tight_layout()
             ax.figure.savefig(out_dir / name, dpi=100)
             plt.close(ax.figure)
