@@ -117,6 +117,12 @@ def build_parser() -> argparse.ArgumentParser:
         "every machine given the same URL and study (the storage knows what is done: no --resume needed); "
         "with --plot-only, write the CSVs and plots from it",
     )
+    parser.add_argument(
+        "--baseline",
+        choices=list(BENCH_METHODS),
+        help="method the paired differences and rliable's probabilities of improvement are taken against "
+        "(default: TwinQMIX when run, else the first method)",
+    )
     parser.add_argument("--study-name", default="learning", help="the shared grid's study name in --storage")
     parser.add_argument(
         "--heartbeat-interval",
@@ -186,7 +192,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 130
         print(f"Benchmark wall time {time.perf_counter() - start:.0f} s", flush=True)
 
-    if not write_reports(out_dir, args.tasks, args.methods, args.seeds):
+    if not write_reports(out_dir, args.tasks, args.methods, args.seeds, baseline=args.baseline):
         return 1
     for spec, message in failures:
         print(f"FAILED: {spec.label}: {message}", file=sys.stderr)
@@ -218,7 +224,7 @@ def _main_with_storage(args: argparse.Namespace, specs: Sequence[RunSpec], comma
         print(f"learning.py: error: {error}", file=sys.stderr)
         return 2
     failures, commands = export_grid(study, out_dir)
-    if not write_reports(out_dir, args.tasks, args.methods, args.seeds, commands):
+    if not write_reports(out_dir, args.tasks, args.methods, args.seeds, commands, args.baseline):
         return 1
     for cell, message in failures:
         print(f"FAILED: {cell}: {message}", file=sys.stderr)

@@ -253,6 +253,126 @@ def results_table(rows: Sequence[dict[str, Any]], tasks: Sequence[str], methods:
     return "\n".join(lines)
 
 
+def last_three_mean(rows: Sequence[dict[str, Any]], task: str, method: str, seed: int) -> float:
+    """
+    The mean greedy return of a run's last three evaluations (the secondary metric).
+
+    :param rows: rows of :func:`collect_rows`
+    :param task: preset name
+    :param method: method name
+    :param seed: seed
+    :return: the mean
+    """
+    run = sorted(
+        (r for r in rows if (r["task"], r["method"], r["seed"]) == (task, method, seed)), key=lambda r: r["timesteps"]
+    )
+    return float(np.mean([r["eval_return_mean"] for r in run[-3:]]))
+
+
+def paired_differences(
+    rows: Sequence[dict[str, Any]], task: str, method: str, baseline: str
+) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """
+    ``method - baseline`` seed by seed, on the seeds both completed.
+
+    :param rows: rows of :func:`collect_rows`
+    :param task: preset name
+    :param method: method name
+    :param baseline: the method differences are taken against
+    :return: the seeds, the differences of final returns and of the last-three means
+    """
+    finals = {(r["method"], r["seed"]): r["eval_return_mean"] for r in final_rows(rows) if r["task"] == task}
+    seeds = sorted(s for (m, s) in finals if m == method and (baseline, s) in finals)
+    final = np.array([finals[method, s] - finals[baseline, s] for s in seeds])
+    last3 = np.array([last_three_mean(rows, task, method, s) - last_three_mean(rows, task, baseline, s) for s in seeds])
+    return seeds, final, last3
+
+
+def wilcoxon_p(differences: np.ndarray) -> float:
+    """
+    The two-sided Wilcoxon signed-rank p-value of paired differences (zeros dropped, scipy's default).
+
+    :param differences: the paired differences
+    :return: the p-value, NaN when every difference is 0 or there are fewer than two
+    """
+    from scipy.stats import wilcoxon
+
+    if len(differences) < 2 or not np.any(differences != 0):
+        return math.nan
+    return float(wilcoxon(differences).pvalue)
+
+
+def paired_table(rows: Sequence[dict[str, Any]], tasks: Sequence[str], methods: Sequence[str], baseline: str) -> str:
+    """
+    Paired differences from ``baseline``: mean with its 95% t-interval and the Wilcoxon p-value,
+    for the final return and for the mean of the last three evaluations.
+
+    :param rows: rows of :func:`collect_rows`
+    :param tasks: preset names
+    :param methods: method names (``baseline`` among them)
+    :param baseline: the method differences are taken against
+    :return: the Markdown table
+    """
+    lines = [
+        f"| task | untrained (step 0) | {baseline} final | method | n | final - {baseline}: mean [95% CI] | "
+        f"Wilcoxon p | last-3 mean - {baseline}: mean [95% CI] |",
+        "|---|---:|---:|---|---:|---|---:|---|",
+    ]
+    for task in tasks:
+        start = [r["eval_return_mean"] for r in rows if r["task"] == task and r["timesteps"] == 0]
+        base = [r["eval_return_mean"] for r in final_rows(rows) if r["task"] == task and r["method"] == baseline]
+        for method in methods:
+            if method == baseline:
+                continue
+            seeds, final, last3 = paired_differences(rows, task, method, baseline)
+            if not seeds:
+                continue
+            cells = []
+            for d in (final, last3):
+                mean, half = mean_ci95(list(d))
+                cells.append(f"{mean:+.3f} [{mean - half:+.3f}, {mean + half:+.3f}]" if len(d) > 1 else f"{mean:+.3f}")
+            lines.append(
+                f"| {task} | {np.mean(start):.3f} | {np.mean(base):.3f} | {method} | {len(seeds)} | {cells[0]} | "
+                f"{wilcoxon_p(final):.3g} | {cells[1]} |"
+            )
+    return "\n".join(lines)
+
+
+def rliable_section(
+    rows: Sequence[dict[str, Any]], out_dir: Path, tasks: Sequence[str], methods: Sequence[str], baseline: str
+) -> list[str]:
+    """
+    rliable's estimates per task (IQM with stratified-bootstrap 95% intervals, probability of
+    improvement over ``baseline``, performance profiles), as Markdown lines, and one
+    ``comparison_<task>.png`` per task.
+
+    :param rows: rows of :func:`collect_rows`
+    :param out_dir: where the figures go
+    :param tasks: preset names
+    :param methods: method names
+    :param baseline: the method the probability of improvement is taken against
+    :return: the lines (a note instead when rliable is not installed)
+    """
+    try:
+        from sb3_emix.compare import compare, comparison_table, plot_comparison
+    except ImportError as error:  # pragma: no cover - the compare extra is part of the test extra
+        return [f"(rliable's estimates need the compare extra: {error})"]
+    lines = []
+    finals = final_rows(rows)
+    for task in tasks:
+        scores = {m: [r["eval_return_mean"] for r in finals if r["task"] == task and r["method"] == m] for m in methods}
+        scores = {m: v for m, v in scores.items() if len(v) >= 2}
+        if baseline not in scores or len(scores) < 2:
+            continue
+        try:
+            result = compare(scores, baseline, task=task)
+        except ImportError as error:
+            return [f"(rliable's estimates need the compare extra: {error})"]
+        plot_comparison(scores, result, out_dir / f"comparison_{task}.png")
+        lines += [f"### {task}", "", comparison_table(result), "", f"Figure: `comparison_{task}.png`.", ""]
+    return lines
+
+
 def write_results_md(
     rows: Sequence[dict[str, Any]],
     path: Path,
@@ -260,6 +380,7 @@ def write_results_md(
     methods: Sequence[str],
     seeds: Sequence[int],
     commands: Sequence[str],
+    baseline: str | None = None,
 ) -> str:
     """
     Write ``results.md`` and return its returns table.
@@ -270,8 +391,12 @@ def write_results_md(
     :param methods: method names
     :param seeds: seeds asked for
     :param commands: the command lines that produced the runs
+    :param baseline: the method paired differences and probabilities of improvement are taken
+        against (default: TwinQMIX when run, else the first method)
     :return: the returns table (as in the file)
     """
+    if baseline is None:
+        baseline = "TwinQMIX" if "TwinQMIX" in methods else methods[0]
     table = results_table(rows, tasks, methods)
     finals = sorted(final_rows(rows), key=lambda r: (tasks.index(r["task"]), methods.index(r["method"]), r["seed"]))
     settings = "\n".join(
@@ -297,6 +422,19 @@ def write_results_md(
         "",
         diagnostics_table(rows, tasks, methods),
         "",
+        f"## Paired differences from {baseline}",
+        "",
+        f"Seed by seed (same seeds, same evaluation episodes), each method minus {baseline}: the mean with its",
+        "95% Student-t interval and the two-sided Wilcoxon signed-rank p-value (NaN when every difference",
+        "is 0), for the final greedy return and for the mean of each run's last three evaluations.",
+        "",
+        paired_table(rows, tasks, methods, baseline),
+        "",
+        f"## rliable: IQM, probability of improvement over {baseline}, performance profiles",
+        "",
+        "Final greedy returns; interquartile mean with stratified-bootstrap 95% intervals (Agarwal et al. 2021).",
+        "",
+        *rliable_section(rows, path.parent, tasks, methods, baseline),
         "## Commands",
         "",
         "```",
@@ -326,6 +464,7 @@ def write_reports(
     methods: Sequence[str],
     seeds: Sequence[int],
     extra_commands: Sequence[str] = (),
+    baseline: str | None = None,
 ) -> bool:
     """
     Write ``learning.csv``, the plots and ``results.md`` from the complete per-run CSVs in ``out_dir``.
@@ -335,6 +474,7 @@ def write_reports(
     :param methods: method names
     :param seeds: seeds
     :param extra_commands: command lines not in ``commands.txt`` (other machines' workers)
+    :param baseline: the method of the paired differences (:func:`write_results_md`)
     :return: whether there was any complete run to report
     """
     rows = collect_rows(out_dir, tasks, methods, seeds)
@@ -346,7 +486,7 @@ def write_reports(
     commands_path = out_dir / "commands.txt"
     commands = commands_path.read_text().splitlines() if commands_path.exists() else []
     commands += [c for c in extra_commands if c not in commands]
-    table = write_results_md(rows, out_dir / "results.md", tasks, methods, seeds, commands)
+    table = write_results_md(rows, out_dir / "results.md", tasks, methods, seeds, commands, baseline)
     print(table)
     print(f"Written: {out_dir}/learning.csv, learning_<task>.png, energy_ratio.png, results.md")
     return True

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch as th
 
@@ -95,3 +96,23 @@ def test_part_timer_takes_nested_calls_off_their_caller_and_restores_what_it_wra
     assert timer.seconds["env"] + timer.seconds["acting"] <= wall
     timer.restore()
     assert "inner" not in vars(work) and Work.outer.__name__ == "outer" and not hasattr(Work.outer, "__wrapped__")
+
+
+def test_the_learning_report_pairs_runs_by_seed():
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_report
+
+    rows = []
+    for seed, (base, other) in enumerate([(1.0, 2.0), (2.0, 4.0), (3.0, 6.0), (4.0, 8.0), (5.0, 10.0)]):
+        for method, final in (("TwinQMIX", base), ("EMIX-scaled", other)):
+            for step, value in ((0, 0.0), (10, final - 1), (20, final - 1), (30, final)):
+                rows.append(dict(task="t", method=method, seed=seed, timesteps=step, eval_return_mean=value))
+    seeds, final, last3 = learning_report.paired_differences(rows, "t", "EMIX-scaled", "TwinQMIX")
+    assert seeds == [0, 1, 2, 3, 4]
+    np.testing.assert_allclose(final, [1, 2, 3, 4, 5])
+    np.testing.assert_allclose(last3, final)  # each run's last three are final - 1, final - 1, final
+    # Five positive differences: the exact two-sided signed-rank p-value is 2 / 2**5.
+    assert learning_report.wilcoxon_p(final) == pytest.approx(0.0625)
+    table = learning_report.paired_table(rows, ["t"], ["TwinQMIX", "EMIX-scaled"], "TwinQMIX")
+    # mean 3, sd sqrt(2.5), t(0.975, 4) = 2.776: half-width 1.963
+    assert "| t | 0.000 | 3.000 | EMIX-scaled | 5 | +3.000 [+1.037, +4.963] | 0.0625 |" in table
