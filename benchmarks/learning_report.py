@@ -11,6 +11,9 @@ from typing import Any
 import numpy as np
 from learning_runs import BENCH_METHODS, CSV_FIELDS, DIAGNOSTICS, format_cell, read_run_csv, run_csv_path
 
+# Two-sided 95% quantiles t_{0.975, df} of Student's t distribution (the benchmark runs without
+# scipy; the paired section's Wilcoxon test takes it from the compare extra); between the listed
+# degrees of freedom the quantile is interpolated linearly in 1 / df.
 T_975 = {
     1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
     11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093,

@@ -51,52 +51,6 @@ BENCH_METHODS: dict[str, dict[str, Any]] = {
 }
 # Evaluation episodes come from seeds of their own, apart from the training env's.
 EVAL_SEED_OFFSET = 10_000
-# Two-sided 95% quantiles t_{0.975, df} of Student's t distribution. scipy is not a dependency;
-# between the listed degrees of freedom the quantile is interpolated linearly in 1 / df.
-T_975 = {
-    1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-    11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093,
-    20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060, 26: 2.056, 27: 2.052, 28: 2.048,
-    29: 2.045, 30: 2.042, 40: 2.021, 60: 2.000, 120: 1.980,
-}  # fmt: skip
-Z_975 = 1.960
-
-
-def t_quantile_975(df: int) -> float:
-    """
-    The 0.975 quantile of Student's t distribution, for two-sided 95% intervals.
-
-    :param df: degrees of freedom (at least 1)
-    :return: the quantile, accurate to about 1e-3
-    """
-    if df < 1:
-        raise ValueError(f"df must be at least 1, got {df}")
-    if df in T_975:
-        return T_975[df]
-    known = sorted(T_975)
-    upper = next((d for d in known if d > df), None)
-    if upper is None:
-        lower, hi_inv, hi_q = known[-1], 0.0, Z_975  # df = infinity is the normal quantile
-    else:
-        lower, hi_inv, hi_q = max(d for d in known if d < df), 1.0 / upper, T_975[upper]
-    lo_inv, lo_q = 1.0 / lower, T_975[lower]
-    weight = (1.0 / df - hi_inv) / (lo_inv - hi_inv)
-    return hi_q + weight * (lo_q - hi_q)
-
-
-def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
-    """
-    Mean and 95% confidence-interval half-width (t distribution, sample std) of ``values``.
-
-    :param values: one value per seed
-    :return: ``(mean, half_width)``; the half-width is NaN for fewer than two values
-    """
-    x = np.asarray(values, dtype=float)
-    if len(x) == 0:
-        return math.nan, math.nan
-    if len(x) < 2:
-        return float(x.mean()), math.nan
-    return float(x.mean()), t_quantile_975(len(x) - 1) * float(x.std(ddof=1)) / math.sqrt(len(x))
 
 
 @dataclass(frozen=True)
