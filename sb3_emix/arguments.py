@@ -7,6 +7,7 @@ from inside RMSprop, and an epsilon above 1 never surfaces at all.
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 
@@ -16,7 +17,8 @@ def _check(name: str, value: Any, ok: bool, allowed: str, meaning: str) -> None:
 
 
 def _number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    # numbers.Real takes numpy's scalars too (a tuned or YAML value may be one); a bool is no setting here.
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def check_arguments(
