@@ -66,7 +66,9 @@ def idle(model: EMIX) -> bool:
     return model._overlap is None or not model._overlap.busy
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"beta": 0.0, "n_target_mixers": 1}, {"n_envs": 2}])
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"beta": 0.0, "n_target_mixers": 1}, {"n_envs": 2}, {"surprise_update": "scaled", "beta": 0.1}]
+)
 def test_overlapped_learning_equals_sequential_learning_that_acts_one_round_behind(kwargs):
     overlapped = toy_model(overlap_learning=True, **FAST, **kwargs).learn(300)
     reference = lagged_model(**kwargs).learn(300)
