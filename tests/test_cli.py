@@ -214,6 +214,13 @@ def test_evaluate_on_another_env_exits_2(trained_run, capsys):
     assert "trained on a different env" in capsys.readouterr().err
 
 
+def test_evaluate_on_a_corrupt_file_says_only_what_helps(tmp_path, capsys):
+    (tmp_path / "model.zip").write_bytes(b"not a zip")
+    assert main(["evaluate", str(tmp_path / "model.zip"), "--preset", "climbing"]) == 2
+    err = capsys.readouterr().err
+    assert "corrupted or truncated" in err and "--preset" not in err and err.count("\n") == 1
+
+
 def test_module_entry_point_exit_status():
     result = subprocess.run(
         [sys.executable, "-m", "sb3_emix.cli", "train", "--env", "no_such_module:env"],
