@@ -145,6 +145,16 @@ def test_a_retired_reading_on_the_command_line_is_refused_with_its_reason(capsys
     assert "surprise_update='detached' was removed: it trained the surprise mixer" in capsys.readouterr().err
 
 
+def test_a_preset_file_with_a_retired_reading_is_refused_with_its_reason(tmp_path, capsys):
+    preset = get_preset("climbing")
+    preset["model_kwargs"]["surprise_update"] = "detached"
+    (tmp_path / "old.json").write_text(json.dumps(preset))
+    argv = ["train", "--preset-file", str(tmp_path / "old.json"), "--timesteps", "5", "--output", str(tmp_path / "r")]
+    assert main(argv) == 2
+    assert "surprise_update='detached' was removed: it trained the surprise mixer" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 def test_mixer_choices_come_from_the_registry(monkeypatch):
     monkeypatch.setitem(MIXERS, "my_mixer", VDNMixer)
     assert build_parser().parse_args(["train", "--mixer", "my_mixer"]).mixer == "my_mixer"
