@@ -32,7 +32,7 @@ from sb3_emix.save_util import (
     saved_team_settings,
     without_retired_state,
 )
-from sb3_emix.utils import atomic_save, deferred_interrupt
+from sb3_emix.utils import atomic_save, deferred_interrupt, reuse_freed_memory
 from sb3_emix.vec_env import as_team_vec_env, check_team_observation, team_env_settings
 
 SelfEMIX = TypeVar("SelfEMIX", bound="EMIX")
@@ -366,6 +366,8 @@ class EMIX(OffPolicyAlgorithm):
         total_timesteps, callback = super()._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+        if self.device.type == "cpu":
+            reuse_freed_memory()
         if resets:
             self._last_rnn_states = self.policy.initial_state(self.env.num_envs)
             self.replay_buffer.drop_unfinished()  # num_timesteps restarts or never counted them

@@ -27,6 +27,7 @@ import torch.multiprocessing as mp
 from sb3_emix.buffers import EpisodeBatch
 from sb3_emix.loss import LossSettings, gradient_steps
 from sb3_emix.policies import EMIXPolicy, RNNAgent
+from sb3_emix.utils import reuse_freed_memory
 
 
 def to_numpy(value: Any) -> Any:
@@ -81,6 +82,7 @@ def _serve(connection: Any, policy: EMIXPolicy, threads: int) -> None:
     # Ctrl-C is the main process's to handle: it waits for the round in progress to finish.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     th.set_num_threads(threads)
+    reuse_freed_memory()
     policy.set_training_mode(True)
     while True:
         try:

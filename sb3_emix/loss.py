@@ -54,7 +54,10 @@ def surprise_term(
     :return: E and the term, each [B, T]
     """
     t, alive = batch.rewards.shape[1], batch.alive
-    sigma = batch.obs.std(-1, correction=0)  # [B, T+1, N] within each agent's observation
+    # The std (correction 0) within each agent's observation, [B, T+1, N]; written out, as
+    # Tensor.std over a last dimension this short takes several times longer.
+    centred = batch.obs - batch.obs.mean(-1, keepdim=True)
+    sigma = centred.square().mean(-1).sqrt()
     state = batch.state
     scale = policy.surprise_scale
     if scale is not None:

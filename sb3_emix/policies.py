@@ -368,20 +368,47 @@ class SurpriseMixer(nn.Module):
         self.q_net = nn.Sequential(nn.Linear(1, hidden_dim), nn.ReLU())
         self.surp_net = nn.Sequential(nn.Linear(1, hidden_dim), nn.ReLU())
         self.main_net = nn.Sequential(nn.Linear(3 * hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1))
+        # The scalar branches' tables (see _tables), with the weights they were built from.
+        self._table_cache: tuple[tuple[th.Tensor, ...], Any] | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The tables are rebuilt from the weights wherever the module is unpickled (the learner process).
+        return {**self.__dict__, "_table_cache": None}
 
     # main_net's first layer on cat([s, q, sigma]) is the sum of three products with slices of its
     # weight. Summing them skips the 768-wide concatenation, the state's share is computed once per
     # step (not per agent), and the two scalar branches take O(H) per input instead of an H x H
     # product (see scalar_relu_tables).
-    def _step_inputs(self, state: th.Tensor, sigma: th.Tensor) -> th.Tensor:
+    def _tables(self) -> tuple[Any, Any]:
+        """
+        The tables of the sigma and q branches (:func:`scalar_relu_tables`). Built once and kept
+        while the weights they come from are unchanged (they are never trained), checked by value
+        at every call: a version counter would miss a write made in another process (the learner
+        process of ``overlap_learning`` shares them). Not kept while autograd records through them.
+        """
+        first, h = self.main_net[0], self.state_net[0].out_features
+        sources = (*self.surp_net[0].parameters(), *self.q_net[0].parameters(), first.weight)
+        tracked = th.is_grad_enabled() and any(p.requires_grad for p in sources)
+        cache = self._table_cache
+        if (
+            not tracked
+            and cache is not None
+            and all(a.device == b.device and th.equal(a, b) for a, b in zip(cache[0], sources))
+        ):
+            return cache[1]
+        tables = (
+            scalar_relu_tables(self.surp_net[0], first.weight[:, 2 * h :]),
+            scalar_relu_tables(self.q_net[0], first.weight[:, h : 2 * h]),
+        )
+        if not tracked:
+            self._table_cache = (tuple(p.detach().clone() for p in sources), tables)
+        return tables
+
+    def _step_inputs(self, state: th.Tensor, sigma: th.Tensor, sigma_tables: Any) -> th.Tensor:
         """[..., N, H]: the state's and the observation std's shares of the first layer."""
         first, h = self.main_net[0], self.state_net[0].out_features
         state_share = F.linear(self.state_net(state), first.weight[:, :h], first.bias).unsqueeze(-2)
-        return state_share + scalar_relu_apply(sigma, scalar_relu_tables(self.surp_net[0], first.weight[:, 2 * h :]))
-
-    def _q_tables(self) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        h = self.state_net[0].out_features
-        return scalar_relu_tables(self.q_net[0], self.main_net[0].weight[:, h : 2 * h])
+        return state_share + scalar_relu_apply(sigma, sigma_tables)
 
     def _energy(self, pre: th.Tensor, alive: th.Tensor) -> th.Tensor:
         """Log-sum-exp over alive agents of V, from the first layer's pre-activation [..., N, H]."""
@@ -399,32 +426,33 @@ class SurpriseMixer(nn.Module):
         :param alive: [..., N] bool, agents present at that step
         :return: [...] energy, logsumexp over alive agents of V[..., n]
         """
-        pre = self._step_inputs(state, sigma) + scalar_relu_apply(q, self._q_tables())
+        sigma_tables, q_tables = self._tables()
+        pre = self._step_inputs(state, sigma, sigma_tables) + scalar_relu_apply(q, q_tables)
         return self._energy(pre, alive)
 
+    @th.no_grad()
     def energy_pair(
         self, state: th.Tensor, sigma: th.Tensor, alive: th.Tensor, q: th.Tensor, q_next: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor]:
         """
         The energy at steps ``0..T-1`` with ``q`` and at steps ``1..T`` with ``q_next``, as two
-        :meth:`forward` calls would give, with each step's state and sigma shares computed once.
-        The second is computed without autograd (no reading backpropagates through it), which
-        shortens EMIX's gradient step when the first is called with autograd on
-        (docs/benchmarks.md, "What each change bought").
+        :meth:`forward` calls would give, without autograd (no reading differentiates V_surp):
+        each step's state and sigma shares are computed once, and the two energies in one pass.
 
         :param state: [B, T+1, S] global states of whole episodes
         :param sigma: [B, T+1, N] observation stds
         :param alive: [B, T+1, N] bool, agents present
         :param q: [B, T, N] Q-values at steps 0..T-1
         :param q_next: [B, T, N] Q-values at steps 1..T
-        :return: the two energies, each [B, T]; the second without gradient
+        :return: the two energies, each [B, T]
         """
-        steps = self._step_inputs(state, sigma)  # [B, T+1, N, H]
-        tables = self._q_tables()
-        energy = self._energy(steps[:, :-1] + scalar_relu_apply(q, tables), alive[:, :-1])
-        with th.no_grad():
-            energy_next = self._energy(steps[:, 1:] + scalar_relu_apply(q_next, tables), alive[:, 1:])
-        return energy, energy_next
+        sigma_tables, q_tables = self._tables()
+        steps = self._step_inputs(state, sigma, sigma_tables)  # [B, T+1, N, H]
+        pre = scalar_relu_apply(th.stack([q, q_next]), q_tables)  # [2, B, T, N, H]
+        pre[0] += steps[:, :-1]
+        pre[1] += steps[:, 1:]
+        energy = self._energy(pre, th.stack([alive[:, :-1], alive[:, 1:]]))
+        return energy[0], energy[1]
 
 
 class RunningMoments(nn.Module):

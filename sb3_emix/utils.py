@@ -1,10 +1,13 @@
-"""Small reliability helpers: atomic file replacement and interrupt-safe critical sections."""
+"""Small helpers: atomic file replacement, interrupt-safe critical sections, glibc's malloc told to reuse memory."""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import os
 import pathlib
+import platform
 import signal
 import tempfile
 import threading
@@ -12,6 +15,40 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 _deferring: list[bool] = []
+
+# mallopt's parameters (glibc's malloc.h) and the values set: 32 MiB is the largest mmap threshold
+# glibc accepts on 64-bit; 1 GiB of free heap is kept before any of it goes back to the OS.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD, _TRIM_THRESHOLD = 32 << 20, 1 << 30
+_malloc_tuned: list[bool] = []
+
+
+def reuse_freed_memory() -> bool:
+    """
+    Have glibc's malloc keep freed blocks of up to 32 MiB in the heap for reuse, instead of
+    handing them back to the OS and taking fresh zeroed pages on the next allocation.
+
+    A gradient step allocates and frees the same megabyte-sized tensors every time; with glibc's
+    defaults each of them comes back as new pages: on a 2-core VM, about 4,800 page faults and
+    15 ms of system time per EMIX step of 32 episodes, and next to none after this call
+    (docs/benchmarks.md). The price is that the process's resident memory stays at its
+    peak. It is process-wide and lasts for the life of the process; :meth:`EMIX.learn` calls it
+    on the CPU, and the learner process of ``overlap_learning`` at its start. Calls after the
+    first do nothing.
+
+    :return: whether the setting is in force (``False`` where the C library is not glibc)
+    """
+    if _malloc_tuned:
+        return _malloc_tuned[0]
+    applied = False
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        # mallopt returns 1 on success; both must hold, or the trim alone would do nothing useful.
+        applied = bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and bool(
+            libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+        )
+    _malloc_tuned.append(applied)
+    return applied
 
 
 @contextlib.contextmanager

@@ -313,3 +313,25 @@ def test_energy_pair_equals_two_forward_calls_with_dead_agents():
     now, after = mixer.energy_pair(state, sigma, alive, q, q_next)
     th.testing.assert_close(now, mixer(state[:, :t], q, sigma[:, :t], alive[:, :t]))
     th.testing.assert_close(after, mixer(state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:]))
+
+
+def test_energies_follow_the_surprise_mixers_weights_when_they_are_written_in_place():
+    # The scalar branches' tables are kept between calls: a weight written in place (a loaded
+    # checkpoint, set_parameters) must reach the energies, as a mixer built afresh computes them.
+    th.manual_seed(2)
+    mixer, other = SurpriseMixer(state_dim=5, hidden_dim=16), SurpriseMixer(state_dim=5, hidden_dim=16)
+    for module in (mixer, other):
+        module.requires_grad_(False)
+    b, t, n = 3, 4, 2
+    state, sigma = th.randn(b, t + 1, 5), th.rand(b, t + 1, n)
+    q, q_next, alive = th.randn(b, t, n), th.randn(b, t, n), th.ones(b, t + 1, n, dtype=th.bool)
+    mixer.energy_pair(state, sigma, alive, q, q_next)
+    mixer.load_state_dict(other.state_dict())
+    got, want = mixer.energy_pair(state, sigma, alive, q, q_next), other.energy_pair(state, sigma, alive, q, q_next)
+    th.testing.assert_close(got, want)
+    with th.no_grad():
+        mixer.main_net[0].weight[:, 20] += 1.0  # a column of the q branch's share only
+        fresh = SurpriseMixer(state_dim=5, hidden_dim=16)
+        fresh.load_state_dict(mixer.state_dict())
+    now = state[:, :t], q, sigma[:, :t], alive[:, :t]
+    th.testing.assert_close(mixer(*now), fresh(*now))
