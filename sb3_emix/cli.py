@@ -242,13 +242,7 @@ def train(args: argparse.Namespace) -> int:
         settings_source = f"preset {preset_name}" if preset else "EMIX defaults (no --preset)"
     print(f"Settings: {settings_source}" + (f"; overrides {overrides}" if overrides else ""))
     team_kwargs = dict(preset["team_kwargs"]) if preset else {}
-    on_cpu = get_device(args.device).type == "cpu"
-    if args.overlap_learning and not on_cpu:
-        raise CLIError(
-            f"--overlap-learning needs --device cpu (got {args.device!r}): its learner process shares CPU memory"
-        )
-    # The main job is guarded, so the learner process may start: on by default where a second core can take it.
-    overlap = args.overlap_learning if args.overlap_learning is not None else on_cpu and (os.cpu_count() or 1) >= 2
+    overlap = _overlap_learning(args, runs_at_once=1)
     run_kwargs = {"seed": args.seed, "device": args.device, "overlap_learning": overlap}
     model_settings = _model_settings({**model_kwargs, **run_kwargs, "verbose": 1})
     method = method_name(model_settings)
@@ -441,6 +435,26 @@ def evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _overlap_learning(args: argparse.Namespace, runs_at_once: int) -> bool:
+    """
+    Whether the runs take their gradient steps in a learner process: ``--overlap-learning`` /
+    ``--no-overlap-learning`` where given, otherwise on for the CPU when every run can have two
+    cores (one acting, one learning). The commands' ``main`` is guarded, so the process may start.
+
+    :param args: parsed command line (``overlap_learning``, ``device``)
+    :param runs_at_once: runs training at the same time in this process (tune's ``--n-jobs``)
+    :return: the setting
+    """
+    on_cpu = get_device(args.device).type == "cpu"
+    if args.overlap_learning and not on_cpu:
+        raise CLIError(
+            f"--overlap-learning needs --device cpu (got {args.device!r}): its learner process shares CPU memory"
+        )
+    if args.overlap_learning is not None:
+        return args.overlap_learning
+    return on_cpu and (os.cpu_count() or 1) >= 2 * runs_at_once
+
+
 def tune(args: argparse.Namespace) -> int:
     """
     ``sb3-emix tune``: run, resume or join an Optuna study (:func:`sb3_emix.tune.optimize`).
@@ -481,6 +495,7 @@ def tune(args: argparse.Namespace) -> int:
             eval_episodes=args.eval_episodes,
             heartbeat_interval=args.heartbeat_interval,
             device=args.device,
+            overlap_learning=_overlap_learning(args, runs_at_once=args.n_jobs),
         )
     except tuning.TuneError as error:
         raise CLIError(str(error)) from error
@@ -514,6 +529,21 @@ def list_presets(args: argparse.Namespace) -> int:
         print(f"{name:<{width}}  {preset['env']}  {preset['timesteps']:,} steps")
         print(f"{'':<{width}}  {preset['description']}")
     return 0
+
+
+def _add_overlap_option(parser: argparse.ArgumentParser, default: str) -> None:
+    """
+    ``--overlap-learning`` / ``--no-overlap-learning`` (see :func:`_overlap_learning`).
+
+    :param parser: the command's parser
+    :param default: what happens without the flag, for the help text
+    """
+    parser.add_argument(
+        "--overlap-learning",
+        action=argparse.BooleanOptionalAction,
+        help="take the gradient steps in a second process while the env runs, acting one round behind "
+        f"(CPU only; docs/algorithm.md, 'Overlapped learning'); default: {default}",
+    )
 
 
 def _add_env_options(parser: argparse.ArgumentParser) -> None:
@@ -598,13 +628,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_parser.add_argument("--mixer", choices=list(MIXERS), help="mixing network")
     train_parser.add_argument("--n-envs", type=_positive_int, default=1, help="env copies stepped together (default 1)")
     train_parser.add_argument("--num-cpus", type=int, default=0, help="worker processes for the copies (default 0)")
-    train_parser.add_argument(
-        "--overlap-learning",
-        action=argparse.BooleanOptionalAction,
-        help="take the gradient steps in a second process while the env runs, acting one round behind "
-        "(CPU only; docs/algorithm.md, 'Overlapped learning'); default: on for --device cpu with 2 or more "
-        "cores, off otherwise",
-    )
+    _add_overlap_option(train_parser, "on for --device cpu with 2 or more cores, off otherwise")
     train_parser.add_argument(
         "--no-gif", action="store_true", help="do not record a greedy episode as policy_*.gif in the run folder"
     )
@@ -687,6 +711,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=60,
         help="seconds between a trial's heartbeats; one silent for twice this is retried (default 60)",
     )
+    _add_overlap_option(tune_parser, "on for --device cpu with at least 2 cores per trial of --n-jobs, off otherwise")
     tune_parser.set_defaults(func=tune)
 
     record_parser = commands.add_parser(

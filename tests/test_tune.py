@@ -446,3 +446,16 @@ def test_a_grid_worker_with_another_grid_is_refused(tmp_path, capsys):
     argv = [*GRID[:-2], "--storage", url, "--study-name", "g", "--out", str(tmp_path), "--plot-only"]
     assert learning.main(argv) == 2
     assert "holds another grid" in capsys.readouterr().err
+
+
+def test_tune_trials_take_their_gradient_steps_in_a_learner_process_where_each_has_two_cores(tmp_path, monkeypatch):
+    import multiprocessing
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    for extra, overlapped in (([], True), (["--n-jobs", "2", "--n-trials", "2"], False)):
+        out = tmp_path / f"tune{len(extra)}"
+        assert main(["tune", *TINY, "--n-trials", "1", *extra, "--output", str(out)]) == 0
+        study = optuna.load_study(study_name="EMIX_climbing", storage=f"sqlite:///{(out / 'study.db').resolve()}")
+        assert [t.user_attrs["overlap_learning"] for t in finished(study)] == [overlapped] * len(finished(study))
+    # Each trial's learner process ends with its trial.
+    assert not [p for p in multiprocessing.active_children() if p.is_alive()]

@@ -111,6 +111,7 @@ class TrialRun(NamedTuple):
     :param eval_episodes: episodes per evaluation
     :param seed: seed of every trial's model and env
     :param device: torch device
+    :param overlap_learning: each trial's ``EMIX(overlap_learning=...)``
     """
 
     n_trials: int
@@ -119,6 +120,7 @@ class TrialRun(NamedTuple):
     eval_episodes: int
     seed: int
     device: str
+    overlap_learning: bool
 
 
 class _Objective:
@@ -139,11 +141,20 @@ class _Objective:
         model_kwargs = trial_model_kwargs(self.preset["model_kwargs"], self.method, params, run.timesteps)
         trial.set_user_attr("method", method_name({**EMIX_DEFAULTS, **model_kwargs}))
         trial.set_user_attr("host", f"{socket.gethostname()}:{os.getpid()}")
+        trial.set_user_attr("overlap_learning", run.overlap_learning)
         env_spec, env_kwargs, team_kwargs = self.preset["env"], self.preset["env_kwargs"], self.preset["team_kwargs"]
         train_env = make_team_vec_env(make_env(env_spec, env_kwargs), **team_kwargs)
         eval_env = make_team_vec_env(make_env(env_spec, env_kwargs), **team_kwargs)
         try:
-            model = EMIX("MlpPolicy", train_env, seed=run.seed, device=run.device, verbose=0, **model_kwargs)
+            model = EMIX(
+                "MlpPolicy",
+                train_env,
+                seed=run.seed,
+                device=run.device,
+                verbose=0,
+                overlap_learning=run.overlap_learning,
+                **model_kwargs,
+            )
             eval_freq = max(1, run.timesteps // run.n_evaluations)
             callback = TrialEvalCallback(eval_env, trial, run.eval_episodes, eval_freq, run.seed + EVAL_SEED_OFFSET)
             model.learn(run.timesteps, callback=callback)
@@ -258,6 +269,7 @@ def optimize(
     eval_episodes: int = 10,
     heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL,
     device: str = "cpu",
+    overlap_learning: bool = False,
     show_progress_bar: bool = True,
 ) -> optuna.Study:
     """
@@ -287,6 +299,11 @@ def optimize(
     :param heartbeat_interval: seconds between heartbeats; a trial silent for twice this is
         retried by the next worker that starts a trial
     :param device: torch device of the trials
+    :param overlap_learning: each trial takes its gradient steps in a learner process
+        (``EMIX(overlap_learning=True)``, CPU only): more steps per second where the machine has
+        two cores per trial at once (docs/benchmarks.md). Off by default, as in :class:`~sb3_emix.EMIX`:
+        the calling script must guard its entry point (``if __name__ == "__main__":``);
+        ``sb3-emix tune`` turns it on where the cores allow
     :param show_progress_bar: show Optuna's progress bar of trials
     :return: the study
     """
@@ -348,7 +365,7 @@ def optimize(
     # A trial of a worker that died before this one started is retried now, not after a trial.
     with quiet_experimental():
         optuna.storages.fail_stale_trials(study)
-    run = TrialRun(n_trials, timesteps, n_evaluations, eval_episodes, seed, device)
+    run = TrialRun(n_trials, timesteps, n_evaluations, eval_episodes, seed, device, overlap_learning)
     objective = _Objective(preset, method, space, run)
     while True:
         remaining = n_trials - counted_trials(study)
