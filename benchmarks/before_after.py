@@ -6,16 +6,18 @@
 
 Each commit is checked out into a temporary git worktree and measured in a fresh process that
 imports ``sb3_emix`` from there (simple_spread N=3; learner = median of 25 gradient steps on 32
-episodes, for EMIX's default reading, EMIX's "detached" where the commit has it,
-and QMIX; acting = median of 3 x 2500 steps with learning off; memory = peak RSS after 25k
-steps of rware tiny-2ag with training). This produced the before/after table of
-``docs/benchmarks.md``.
+episodes, for EMIX's default reading, its "frozen" and "scaled" readings where the commit has
+them, TwinQMIX and QMIX, with the page faults and system time per step; acting = median of
+3 x 2500 steps with learning off; memory = peak RSS after 25k steps of rware tiny-2ag with
+training). This produced the before/after tables of ``docs/benchmarks.md``; the load averages
+before and after are printed with them.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -41,7 +43,9 @@ out = {}
 if sys.argv[2] == "speed":
     settings = {
         "EMIX": dict(beta=0.01, n_target_mixers=2),  # the commit's default reading
-        "EMIX_detached": dict(beta=0.01, n_target_mixers=2, surprise_update="detached"),
+        "EMIX_frozen": dict(beta=0.01, n_target_mixers=2, surprise_update="frozen"),
+        "EMIX_scaled": dict(beta=0.01, n_target_mixers=2, surprise_update="scaled"),
+        "TwinQMIX": dict(beta=0.0, n_target_mixers=2),
         "QMIX": dict(beta=0.0, n_target_mixers=1),
     }
     for name, kw in settings.items():
@@ -53,11 +57,16 @@ if sys.argv[2] == "speed":
         for _ in range(3):
             model.train(1, 32)
         times = []
+        before = resource.getrusage(resource.RUSAGE_SELF)
         for _ in range(25):
             start = time.perf_counter()
             model.train(1, 32)
             times.append(time.perf_counter() - start)
+        after = resource.getrusage(resource.RUSAGE_SELF)
         out[f"learner_{name}_ms"] = 1000 * statistics.median(times)
+        # Fresh pages taken and kernel time per step (what reuse_freed_memory removes).
+        out[f"learner_{name}_page_faults"] = (after.ru_minflt - before.ru_minflt) / 25
+        out[f"learner_{name}_system_ms"] = 1000 * (after.ru_stime - before.ru_stime) / 25
     model = EMIX("MlpPolicy", spread(), seed=0, device="cpu", learning_starts=10**9)
     model.learn(200)
     rates = []
@@ -99,6 +108,7 @@ def main() -> None:
         "(the spread between fresh processes is 10-20%% on this machine)",
     )
     args = parser.parse_args()
+    print(json.dumps({"load_average_before": os.getloadavg()}), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         trees = {commit: Path(tmp) / commit for commit in args.commits}
         try:
@@ -112,6 +122,7 @@ def main() -> None:
                     if args.memory:
                         figures.update(measure(tree, "memory"))
                     rounds[commit].append(figures)
+            print(json.dumps({"load_average_after": os.getloadavg()}), flush=True)
             for commit, runs in rounds.items():
                 medians = {key: statistics.median(run[key] for run in runs) for key in runs[0]}
                 print(json.dumps({"commit": commit, "rounds": len(runs), **medians}), flush=True)

@@ -6,8 +6,9 @@
 For each task and EMIX reading: the paired difference from TwinQMIX (mean, 95% t-interval,
 Wilcoxon p), the task's delta as the plan fixes it, and whether the lower end clears -delta.
 ``scaled`` becomes the default only if every task of the grid clears it and the mean difference
-is positive on at least two tasks; a task with missing cells, or the sparse task not yet chosen,
-leaves the verdict open.
+is positive on at least two tasks; a task with missing cells leaves the verdict open. No sparse
+task passed the pre-screen (both of the plan's candidates failed it), so, as the plan says, the grid
+runs without one.
 """
 
 from __future__ import annotations
@@ -19,8 +20,11 @@ from pathlib import Path
 import numpy as np
 from learning_report import collect_rows, final_rows, mean_ci95, paired_differences, wilcoxon_p
 
-# The sparse task enters once its pre-screen (PLAN.md) has picked one; until then the verdict is open.
+# The sparse task of the plan, had one passed its pre-screen: TwinQMIX's final greedy return was 0.000
+# on lbf-5x5-2p-1f-coop (seed 100, 100k steps) and on lbf-8x8-2p-2f-coop (seeds 100 and 101, 500k),
+# against the screen's 0.5 on every seed (prescreen/, prescreen-8x8/).
 SPARSE_TASK: str | None = None
+SPARSE_SCREENED = True
 TASKS = ("climbing", "penalty", "simple_spread", *([SPARSE_TASK] if SPARSE_TASK else []))
 READINGS = ("EMIX-frozen", "EMIX-scaled")
 BASELINE = "TwinQMIX"
@@ -56,7 +60,7 @@ def main() -> int:
     rows = collect_rows(Path(args.out), list(TASKS), [BASELINE, *READINGS], list(SEEDS))
     print("| task | delta | reading | seeds | mean [95% CI] | Wilcoxon p | lower end > -delta |")
     print("|---|---:|---|---:|---|---:|---|")
-    verdict_open = SPARSE_TASK is None
+    verdict_open = SPARSE_TASK is None and not SPARSE_SCREENED
     clears, positive = {r: True for r in READINGS}, {r: 0 for r in READINGS}
     for task in TASKS:
         d = delta(rows, task)
@@ -77,15 +81,26 @@ def main() -> int:
             )
     print()
     if SPARSE_TASK is None:
-        print("The plan's sparse task has not entered the grid: its pre-screen has not been run.")
+        print(
+            "No sparse task: both candidates failed the pre-screen, so the grid runs without one (the plan)."
+            if SPARSE_SCREENED
+            else "The plan's sparse task has not entered the grid: its pre-screen has not been run."
+        )
+
+    def counts(reading: str) -> str:
+        return f"every lower end clears -delta: {clears[reading]}; positive means: {positive[reading]} (2 needed)"
+
     scaled_passes = clears["EMIX-scaled"] and positive["EMIX-scaled"] >= 2
-    counts = (
-        f"every lower end clears -delta: {clears['EMIX-scaled']}; positive means: {positive['EMIX-scaled']} (2 needed)"
-    )
     if verdict_open:
-        print(f"Verdict: open, cells are missing (so far {counts}). The default stays `frozen`.")
+        print(f"Verdict: open, cells are missing (so far {counts('EMIX-scaled')}).")
     else:
-        print(f"Verdict ({counts}): `scaled` {'becomes' if scaled_passes else 'does not become'} the default.")
+        print(
+            f"Verdict ({counts('EMIX-scaled')}): `scaled` {'becomes' if scaled_passes else 'does not become'}"
+            " the default."
+        )
+    # The same criteria for `frozen`, whose term is about 1e-5 of the reward: what a perturbation of
+    # training that carries no information meets (described only; it decides nothing).
+    print(f"For comparison, EMIX-frozen: {counts('EMIX-frozen')}.")
     return 0
 
 

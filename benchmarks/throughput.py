@@ -419,6 +419,8 @@ def main() -> None:
             "python": platform.python_version(),
             "torch": th.__version__,
             "torch_threads": args.threads,
+            # 1-, 5- and 15-minute load averages: a figure is only as quiet as the machine was.
+            "load_average_before": os.getloadavg(),
         },
         "repeats": args.repeats,
         "tasks": {},
@@ -473,6 +475,7 @@ def main() -> None:
         "rware-tiny-2ag, MALLOC_MMAP_THRESHOLD_=131072": memory("rware-tiny-2ag", steps, args.threads, 131072),
     }
     results["memory_peak_rss_self_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    results["machine"]["load_average_after"] = os.getloadavg()
 
     print_table(results)
     if args.out is None and args.quick:
@@ -494,6 +497,9 @@ def print_table(results: dict[str, Any]) -> None:
 
     :param results: what :func:`main` measured
     """
+    machine = results["machine"]
+    loads = f"before {machine['load_average_before']}, after {machine['load_average_after']}"
+    print(f"\nload average (1, 5, 15 min): {loads}")
     print(
         "\n| task | env only (steps/s) | acting (steps/s) | train, 1 step/episode | train, 1 step/4 episodes "
         "| train / env only | learner EMIX (ms) | learner QMIX (ms) | learner VDN (ms) |"

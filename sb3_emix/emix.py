@@ -63,9 +63,11 @@ class EMIX(OffPolicyAlgorithm):
     :param beta: weight of the energy (surprise) term; 0 disables it
     :param surprise_update: how the paper's surprise term is read (``docs/algorithm.md``,
         "Readings of the surprise term"); in both the surprise mixer keeps its initial weights
-        (Algorithm 1): ``"frozen"`` (the default, the paper's: ``beta * E`` is added to the
-        target) or ``"scaled"`` (ours: standardised inputs and ``beta * rho_r * clip(E / rho_E,
-        -3, 3)``, so that beta is the term's size relative to a typical per-step reward)
+        (Algorithm 1): ``"scaled"`` (the default, ours: standardised inputs and ``beta * rho_r *
+        clip(E / rho_E, -3, 3)``, so that beta is the term's size relative to a typical per-step
+        reward; chosen by the pre-registered comparison of docs/results.md) or ``"frozen"`` (the
+        paper's, literally: ``beta * E`` is added to the target, about 1e-5 of the reward with a
+        random surprise mixer)
     :param n_target_mixers: number m of target mixers; the TD target takes their minimum
     :param mixer: ``"qmix"`` (monotonic hypernetwork mixer) or ``"vdn"`` (sum)
     :param target_update_interval: collected episodes between target updates
@@ -114,7 +116,7 @@ class EMIX(OffPolicyAlgorithm):
         batch_size: int = 32,
         gamma: float = 0.99,
         beta: float = 0.01,
-        surprise_update: str = "frozen",
+        surprise_update: str = "scaled",
         n_target_mixers: int = 2,
         mixer: str = "qmix",
         target_update_interval: int = 200,

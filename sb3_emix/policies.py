@@ -584,7 +584,7 @@ class EMIXPolicy(BasePolicy):
         mixer_kwargs: dict[str, Any] | None = None,
         n_target_mixers: int = 2,
         use_surprise: bool = True,
-        surprise_update: str = "frozen",
+        surprise_update: str = "scaled",
         agent_hidden_dim: int = 64,
         mixer_embed_dim: int = 32,
         hypernet_dim: int = 64,

@@ -34,14 +34,20 @@ def reuse_freed_memory() -> bool:
     (docs/benchmarks.md). The price is that the process's resident memory stays at its
     peak. It is process-wide and lasts for the life of the process; :meth:`EMIX.learn` calls it
     on the CPU, and the learner process of ``overlap_learning`` at its start. Calls after the
-    first do nothing.
+    first do nothing. Settings the environment gives glibc's malloc win: with any ``MALLOC_*_``
+    variable or a ``glibc.malloc`` tunable set (``MALLOC_MMAP_THRESHOLD_=131072`` keeps the
+    memory of long-episode runs low, docs/benchmarks.md) nothing is changed.
 
-    :return: whether the setting is in force (``False`` where the C library is not glibc)
+    :return: whether the setting is in force (``False`` where the C library is not glibc, or the
+        environment sets malloc's behaviour)
     """
     if _malloc_tuned:
         return _malloc_tuned[0]
     applied = False
-    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+    user_set = any(name.startswith("MALLOC_") and name.endswith("_") for name in os.environ) or (
+        "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", "")
+    )
+    if not user_set and platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         # mallopt returns 1 on success; both must hold, or the trim alone would do nothing useful.
         applied = bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and bool(

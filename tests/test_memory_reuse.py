@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 import sys
@@ -40,3 +41,14 @@ def test_gradient_steps_after_learn_take_no_fresh_pages():
     # (its megabyte-sized temporaries came back as new pages each time); reused, about 10.
     out = subprocess.run([sys.executable, "-c", FAULTS_PER_STEP], capture_output=True, text=True, check=True)
     assert float(out.stdout.split()[-1]) < 500
+
+
+@pytest.mark.skipif(not GLIBC, reason="the setting is glibc's mallopt")
+def test_a_malloc_setting_in_the_environment_is_left_alone():
+    # MALLOC_MMAP_THRESHOLD_=131072 is the documented way to keep long-episode runs' memory low.
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "131072"}
+    code = "from sb3_emix.utils import reuse_freed_memory; print(reuse_freed_memory())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.split()[-1] == "False"
+    plain = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert plain.stdout.split()[-1] == "True"
