@@ -14,7 +14,7 @@ from typing import NamedTuple
 import torch as th
 
 from sb3_emix.buffers import EpisodeBatch
-from sb3_emix.policies import EMIXPolicy
+from sb3_emix.policies import EMIXPolicy, RunningMoments
 from sb3_emix.utils import deferred_interrupt
 
 # Agent-steps (episodes x (T+1) x N) per backward pass: bounds the learner's activation memory.
@@ -36,48 +36,130 @@ class LossSettings(NamedTuple):
     max_grad_norm: float
 
 
+def observation_std(obs: th.Tensor) -> th.Tensor:
+    """
+    The std (correction 0) within each agent's observation; written out, as ``Tensor.std`` over
+    a last dimension this short takes several times longer.
+
+    :param obs: [..., O] observations
+    :return: [...] their stds
+    """
+    centred = obs - obs.mean(-1, keepdim=True)
+    return centred.square().mean(-1).sqrt()
+
+
+def scale_samples(batch: EpisodeBatch, q: th.Tensor, sigma: th.Tensor) -> dict[str, tuple[th.Tensor, th.Tensor]]:
+    """
+    What each input statistic of the ``scaled`` reading averages, with the samples' weights.
+
+    :param batch: sampled episodes
+    :param q: [B, T, N] Q-values of the actions taken
+    :param sigma: [B, T+1, N] observation stds
+    :return: for ``reward``, ``state``, ``q`` and ``sigma`` of :class:`~sb3_emix.policies.SurpriseScale`:
+        the samples and their weights (real steps; alive agents of real steps)
+    """
+    t = batch.rewards.shape[1]
+    agent_steps = batch.mask.unsqueeze(-1) * batch.alive[:, :t]  # [B, T, N]
+    return {
+        "reward": (batch.rewards, batch.mask),
+        "state": (batch.state[:, :t], batch.mask),
+        "q": (q, agent_steps),
+        "sigma": (sigma[:, :t], agent_steps),
+    }
+
+
 def surprise_term(
-    policy: EMIXPolicy, batch: EpisodeBatch, q: th.Tensor, q_next: th.Tensor, beta: float
+    policy: EMIXPolicy,
+    batch: EpisodeBatch,
+    q: th.Tensor,
+    q_next: th.Tensor,
+    beta: float,
+    update_statistics: bool = True,
 ) -> tuple[th.Tensor, th.Tensor]:
     """
     The energy E = lse' - lse of the fixed surprise mixer and the term the TD target adds.
 
     ``frozen``: ``beta * E`` on the raw inputs. ``scaled``: the inputs standardised by running
     statistics and ``beta * rho_r * clip(E / rho_E, -c, c)``; this batch updates the
-    statistics first (:class:`~sb3_emix.policies.SurpriseScale`).
+    statistics first (:class:`~sb3_emix.policies.SurpriseScale`), unless the caller already did.
 
     :param policy: the policy (its surprise mixer, and its running statistics for ``scaled``)
     :param batch: sampled episodes
     :param q: [B, T, N] Q-values of the actions taken
     :param q_next: [B, T, N] target Q-values of the next actions
     :param beta: weight of the term
+    :param update_statistics: average this batch into the ``scaled`` statistics (``False`` for
+        the chunks of a batch whose statistics :func:`update_scale_over_chunks` updated)
     :return: E and the term, each [B, T]
     """
-    t, alive = batch.rewards.shape[1], batch.alive
-    # The std (correction 0) within each agent's observation, [B, T+1, N]; written out, as
-    # Tensor.std over a last dimension this short takes several times longer.
-    centred = batch.obs - batch.obs.mean(-1, keepdim=True)
-    sigma = centred.square().mean(-1).sqrt()
+    alive = batch.alive
+    sigma = observation_std(batch.obs)  # [B, T+1, N]
     state = batch.state
     scale = policy.surprise_scale
     if scale is not None:
-        agent_steps = batch.mask.unsqueeze(-1) * alive[:, :t]  # [B, T, N] alive agents of real steps
-        scale.reward.update(batch.rewards, batch.mask)
-        scale.state.update(state[:, :t], batch.mask)
-        scale.q.update(q, agent_steps)
-        scale.sigma.update(sigma[:, :t], agent_steps)
+        if update_statistics:
+            for name, (samples, weight) in scale_samples(batch, q, sigma).items():
+                getattr(scale, name).update(samples, weight)
         state, sigma = scale.state.standardise(state), scale.sigma.standardise(sigma)
         q, q_next = scale.q.standardise(q), scale.q.standardise(q_next)
     lse, lse_next = policy.surprise_mixer.energy_pair(state, sigma, alive, q, q_next)
     energy = lse_next - lse
     if scale is None:
         return energy, beta * energy
-    scale.energy.update(energy, batch.mask)
+    if update_statistics:
+        scale.energy.update(energy, batch.mask)
     return energy, scale.term(energy, beta)
 
 
+@th.no_grad()
+def update_scale_over_chunks(policy: EMIXPolicy, chunks: list[EpisodeBatch]) -> None:
+    """
+    Update the ``scaled`` statistics once with a whole batch that goes through the loss in
+    chunks, as :func:`surprise_term` would with the whole batch: the inputs' statistics from
+    every chunk's samples together, then the energy's from every chunk's energy under them.
+
+    :param policy: the policy (``surprise_update="scaled"``)
+    :param chunks: the batch's chunks (:meth:`~sb3_emix.buffers.EpisodeBatch.chunks`)
+    """
+    scale = policy.surprise_scale
+    chosen = [agent_q_values(policy, chunk)[1:] for chunk in chunks]  # (q, q_next) per chunk
+    samples = [scale_samples(chunk, q, observation_std(chunk.obs)) for chunk, (q, _) in zip(chunks, chosen)]
+    for name in samples[0]:
+        parts = [RunningMoments.moments(*chunk_samples[name]) for chunk_samples in samples]
+        getattr(scale, name).update_with(RunningMoments.combine(parts))
+    energies = [surprise_term(policy, chunk, q, q_next, 0.0, False)[0] for chunk, (q, q_next) in zip(chunks, chosen)]
+    parts = [RunningMoments.moments(energy, chunk.mask) for energy, chunk in zip(energies, chunks)]
+    scale.energy.update_with(RunningMoments.combine(parts))
+
+
+def agent_q_values(policy: EMIXPolicy, batch: EpisodeBatch) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """
+    The agent's Q-values over whole episodes, those of the actions taken, and the target agent's
+    of the next actions (double Q: the online agent picks among the available ones).
+
+    :param policy: the policy
+    :param batch: sampled episodes
+    :return: q_all [B, T+1, N, A], q [B, T, N] and q_next [B, T, N] (without gradient)
+    """
+    t = batch.rewards.shape[1]
+    no_action = th.full_like(batch.actions[:, :1], -1)
+    prev_actions = th.cat([no_action, batch.actions], dim=1)  # [B, T+1, N]
+    q_all, _ = policy.agent(batch.obs, prev_actions)  # [B, T+1, N, A]
+    q = q_all[:, :t].gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)  # [B, T, N]
+    with th.no_grad():
+        target_q_all, _ = policy.agent_target(batch.obs, prev_actions)  # [B, T+1, N, A]
+        next_action_mask = batch.action_mask[:, 1:]
+        a_next = q_all[:, 1:].detach().masked_fill(~next_action_mask, -th.inf).argmax(-1, keepdim=True)
+        q_next = target_q_all[:, 1:].gather(-1, a_next).squeeze(-1)  # [B, T, N]
+    return q_all, q, q_next
+
+
 def emix_loss(
-    policy: EMIXPolicy, batch: EpisodeBatch, settings: LossSettings, n_real: th.Tensor | None = None
+    policy: EMIXPolicy,
+    batch: EpisodeBatch,
+    settings: LossSettings,
+    n_real: th.Tensor | None = None,
+    update_statistics: bool = True,
 ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
     """
     The EMIX loss of ``docs/algorithm.md``, term by term.
@@ -87,22 +169,16 @@ def emix_loss(
     :param settings: gamma, beta and the gradient clip
     :param n_real: real transitions of the whole batch when ``batch`` is one chunk of it
         (sums over chunks then add up to the whole batch's loss); default: this batch's
+    :param update_statistics: average this batch into the ``scaled`` reading's statistics
+        (``False`` when the whole batch's were updated before its chunks)
     :return: the loss and detached statistics for the logger
     """
     n_real = batch.mask.sum() if n_real is None else n_real
     t = batch.rewards.shape[1]
     mask = batch.mask  # [B, T]
-    no_action = th.full_like(batch.actions[:, :1], -1)
-    prev_actions = th.cat([no_action, batch.actions], dim=1)  # [B, T+1, N]
-    q_all, _ = policy.agent(batch.obs, prev_actions)  # [B, T+1, N, A]
-    q = q_all[:, :t].gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)  # [B, T, N]
+    _, q, q_next = agent_q_values(policy, batch)  # q [B, T, N] with gradient; q_next (double Q) without
     q_tot = policy.mixer(q, batch.state[:, :t]).squeeze(0)  # [B, T]
     with th.no_grad():
-        target_q_all, _ = policy.agent_target(batch.obs, prev_actions)  # [B, T+1, N, A]
-        # Double Q: the online agent picks the next action among the available ones.
-        next_action_mask = batch.action_mask[:, 1:]
-        a_next = q_all[:, 1:].detach().masked_fill(~next_action_mask, -th.inf).argmax(-1, keepdim=True)
-        q_next = target_q_all[:, 1:].gather(-1, a_next).squeeze(-1)  # [B, T, N]
         # Maxmin: the smallest of the m target mixers (the m latest mixer snapshots).
         q_tot_next = policy.mixer_targets(q_next, batch.state[:, 1:]).min(0).values  # [B, T]
         # Only a true terminal stops bootstrapping; a time limit (truncation) bootstraps.
@@ -113,7 +189,7 @@ def emix_loss(
         with th.no_grad():
             # Algorithm 1: only theta is updated; E is a stop-gradient term of the target, and
             # the surprise mixer, never trained, is its own target.
-            energy, term = surprise_term(policy, batch, q, q_next, settings.beta)  # [B, T]
+            energy, term = surprise_term(policy, batch, q, q_next, settings.beta, update_statistics)  # [B, T]
         target = target + term
         stats.update(
             energy_ratio=(energy * mask).sum() / n_real,
@@ -158,8 +234,13 @@ def gradient_steps(
         # Long episodes (RWARE: 500 steps) go through in chunks of whole episodes, each loss
         # divided by the whole batch's n_real: the gradients add up to the whole batch's, and
         # activation memory stays bounded.
-        for chunk in batch.chunks(MAX_ROWS_PER_CHUNK):
-            loss, stats = emix_loss(policy, chunk, settings, n_real)
+        chunks = list(batch.chunks(MAX_ROWS_PER_CHUNK))
+        # The scaled reading's statistics are the whole batch's, updated once per step.
+        whole = len(chunks) == 1 or policy.surprise_scale is None or not policy.use_surprise
+        if not whole:
+            update_scale_over_chunks(policy, chunks)
+        for chunk in chunks:
+            loss, stats = emix_loss(policy, chunk, settings, n_real, update_statistics=whole)
             loss.backward()
             for key, value in stats.items():
                 totals[key] = totals.get(key, 0.0) + value

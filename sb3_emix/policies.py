@@ -477,6 +477,46 @@ class RunningMoments(nn.Module):
         self.register_buffer("var", th.ones(shape))
         self.register_buffer("count", th.zeros(()))
 
+    @staticmethod
+    def moments(x: th.Tensor, weight: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor] | None:
+        """
+        One batch's total weight, weighted mean and weighted variance over its sample dimensions.
+
+        :param x: [..., *shape] samples
+        :param weight: [...] each sample's weight (the padding mask)
+        :return: ``(total, mean, var)``, or ``None`` for a batch of weight 0
+        """
+        total = weight.sum()
+        if total <= 0:
+            return None
+        w = (weight / total).reshape(*weight.shape, *([1] * (x.dim() - weight.dim())))
+        dims = tuple(range(weight.dim()))
+        mean = (w * x).sum(dims)
+        return total, mean, (w * (x - mean) ** 2).sum(dims)
+
+    @staticmethod
+    def combine(
+        parts: list[tuple[th.Tensor, th.Tensor, th.Tensor] | None],
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor] | None:
+        """
+        The moments of several batches taken together, from each one's :meth:`moments` (Chan et
+        al.'s pairwise update), for a batch that is processed in chunks.
+
+        :param parts: each chunk's moments (``None`` for a chunk of weight 0)
+        :return: the moments of the whole, or ``None`` if it has weight 0
+        """
+        kept = [part for part in parts if part is not None]
+        if not kept:
+            return None
+        total, mean, var = kept[0]
+        for other_total, other_mean, other_var in kept[1:]:
+            both = total + other_total
+            delta = other_mean - mean
+            var = (total * var + other_total * other_var) / both + delta**2 * total * other_total / both**2
+            mean = mean + delta * other_total / both
+            total = both
+        return total, mean, var
+
     @th.no_grad()
     def update(self, x: th.Tensor, weight: th.Tensor) -> None:
         """
@@ -485,13 +525,18 @@ class RunningMoments(nn.Module):
         :param x: [..., *shape] samples
         :param weight: [...] each sample's weight (the padding mask); a batch of weight 0 is skipped
         """
-        total = weight.sum()
-        if total <= 0:
+        self.update_with(self.moments(x, weight))
+
+    @th.no_grad()
+    def update_with(self, moments: tuple[th.Tensor, th.Tensor, th.Tensor] | None) -> None:
+        """
+        Average in one batch given by its :meth:`moments` (or :meth:`combine` of its chunks').
+
+        :param moments: ``(total, mean, var)``; ``None`` (weight 0) is skipped
+        """
+        if moments is None:
             return
-        w = (weight / total).reshape(*weight.shape, *([1] * self.mean.dim()))
-        dims = tuple(range(weight.dim()))
-        batch_mean = (w * x).sum(dims)
-        batch_var = (w * (x - batch_mean) ** 2).sum(dims)
+        _, batch_mean, batch_var = moments
         self.count.add_(1.0)
         k = th.clamp(1.0 / self.count, min=self.rate)
         delta = batch_mean - self.mean

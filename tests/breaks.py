@@ -49,6 +49,8 @@ BREAKS = [
      [('th.zeros(shape))', 'th.zeros(shape), persistent=False)'),
       ('th.ones(shape))', 'th.ones(shape), persistent=False)'),
       ('th.zeros(()))', 'th.zeros(()), persistent=False)')]),
+    ("chunks' moments combined without their between-chunk spread", POLICIES,
+     [(" + delta**2 * total * other_total / both**2", "")]),
     ("running statistics never forget (rate ignored)", POLICIES,
      [("k = th.clamp(1.0 / self.count, min=self.rate)", "k = 1.0 / self.count")]),
     ("surprise mixer handed to the optimizer", POLICIES,

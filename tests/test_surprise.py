@@ -111,3 +111,15 @@ def test_the_statistics_are_saved_and_a_loaded_model_continues_as_the_original(t
     loaded._gradient_steps([batch])
     for key, value in model.policy.state_dict().items():
         assert th.equal(value, loaded.policy.state_dict()[key]), key
+
+
+def test_moments_of_chunks_combined_equal_the_moments_of_the_whole_batch():
+    # A chunked batch (long episodes) updates the scaled reading's statistics once, from its chunks' moments.
+    th.manual_seed(0)
+    x, weight = th.randn(9, 4, 3) * 5 + 2, (th.rand(9, 4) > 0.3).float()
+    weight[3:6] = 0.0  # a chunk of padding only
+    whole = RunningMoments.moments(x, weight)
+    parts = [RunningMoments.moments(x[i : i + 3], weight[i : i + 3]) for i in range(0, 9, 3)]
+    for got, want in zip(RunningMoments.combine(parts), whole):
+        th.testing.assert_close(got, want)
+    assert RunningMoments.combine([None, None]) is None
