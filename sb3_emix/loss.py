@@ -227,7 +227,10 @@ def gradient_steps(
     :return: each step's statistics
     """
     logs: list[dict[str, float]] = []
+    scale = policy.surprise_scale if policy.use_surprise else None
     for batch in batches:
+        # A refused step leaves the model as it was, the scaled reading's statistics included.
+        statistics = None if scale is None else [buffer.clone() for buffer in scale.buffers()]
         policy.optimizer.zero_grad(set_to_none=True)
         n_real = batch.mask.sum()
         totals: dict[str, th.Tensor] = {}
@@ -236,7 +239,7 @@ def gradient_steps(
         # activation memory stays bounded.
         chunks = list(batch.chunks(MAX_ROWS_PER_CHUNK))
         # The scaled reading's statistics are the whole batch's, updated once per step.
-        whole = len(chunks) == 1 or policy.surprise_scale is None or not policy.use_surprise
+        whole = len(chunks) == 1 or scale is None
         if not whole:
             update_scale_over_chunks(policy, chunks)
         for chunk in chunks:
@@ -246,7 +249,14 @@ def gradient_steps(
                 totals[key] = totals.get(key, 0.0) + value
         values = batch_statistics(totals)
         grad_norm = th.nn.utils.clip_grad_norm_(policy.online_parameters, settings.max_grad_norm)
-        raise_if_non_finite(values, grad_norm, n_updates + len(logs))
+        try:
+            raise_if_non_finite(values, grad_norm, n_updates + len(logs))
+        except FloatingPointError:
+            if statistics is not None:
+                with th.no_grad():
+                    for buffer, saved in zip(scale.buffers(), statistics):
+                        buffer.copy_(saved)
+            raise
         with deferred_interrupt():
             policy.optimizer.step()
             on_update()

@@ -120,7 +120,7 @@ class TrialRun(NamedTuple):
     eval_episodes: int
     seed: int
     device: str
-    overlap_learning: bool
+    overlap_learning: bool = False
 
 
 class _Objective:
