@@ -40,33 +40,28 @@ assert sb3_emix.__file__.startswith(sys.argv[1]), sb3_emix.__file__
 def spread():
     return simple_spread_module.parallel_env(N=3, local_ratio=0.0, max_cycles=25, continuous_actions=False)
 out = {}
-if sys.argv[2] == "speed":
-    settings = {
-        "EMIX": dict(beta=0.01, n_target_mixers=2),  # the commit's default reading
-        "EMIX_frozen": dict(beta=0.01, n_target_mixers=2, surprise_update="frozen"),
-        "EMIX_scaled": dict(beta=0.01, n_target_mixers=2, surprise_update="scaled"),
-        "TwinQMIX": dict(beta=0.0, n_target_mixers=2),
-        "QMIX": dict(beta=0.0, n_target_mixers=1),
-    }
-    for name, kw in settings.items():
-        try:
-            model = EMIX("MlpPolicy", spread(), seed=0, device="cpu", learning_starts=10**9, **kw)
-        except (TypeError, ValueError):  # a commit before surprise_update, or without this reading
-            continue
-        model.learn(1000)
-        for _ in range(3):
-            model.train(1, 32)
-        times = []
-        before = resource.getrusage(resource.RUSAGE_SELF)
-        for _ in range(25):
-            start = time.perf_counter()
-            model.train(1, 32)
-            times.append(time.perf_counter() - start)
-        after = resource.getrusage(resource.RUSAGE_SELF)
-        out[f"learner_{name}_ms"] = 1000 * statistics.median(times)
-        # Fresh pages taken and kernel time per step (what reuse_freed_memory removes).
-        out[f"learner_{name}_page_faults"] = (after.ru_minflt - before.ru_minflt) / 25
-        out[f"learner_{name}_system_ms"] = 1000 * (after.ru_stime - before.ru_stime) / 25
+if sys.argv[2] == "learner":
+    name, kw = sys.argv[3], json.loads(sys.argv[4])
+    try:
+        model = EMIX("MlpPolicy", spread(), seed=0, device="cpu", learning_starts=10**9, **kw)
+    except (TypeError, ValueError):  # a commit before surprise_update, or without this reading
+        print(json.dumps(out))
+        sys.exit(0)
+    model.learn(1000)
+    for _ in range(3):
+        model.train(1, 32)
+    times = []
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    for _ in range(25):
+        start = time.perf_counter()
+        model.train(1, 32)
+        times.append(time.perf_counter() - start)
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    out[f"learner_{name}_ms"] = 1000 * statistics.median(times)
+    # Fresh pages taken and kernel time per step (what reuse_freed_memory removes).
+    out[f"learner_{name}_page_faults"] = (after.ru_minflt - before.ru_minflt) / 25
+    out[f"learner_{name}_system_ms"] = 1000 * (after.ru_stime - before.ru_stime) / 25
+elif sys.argv[2] == "acting":
     model = EMIX("MlpPolicy", spread(), seed=0, device="cpu", learning_starts=10**9)
     model.learn(200)
     rates = []
@@ -83,16 +78,43 @@ print(json.dumps(out))
 """
 
 
-def measure(tree: Path, what: str) -> dict[str, float]:
+# The learner's settings, each measured in a process of its own: in one process a model measured
+# after others ran slower (by up to 1.5x), and glibc had by then raised its mmap threshold.
+LEARNER_SETTINGS = {
+    "EMIX": dict(beta=0.01, n_target_mixers=2),  # the commit's default reading
+    "EMIX_frozen": dict(beta=0.01, n_target_mixers=2, surprise_update="frozen"),
+    "EMIX_scaled": dict(beta=0.01, n_target_mixers=2, surprise_update="scaled"),
+    "TwinQMIX": dict(beta=0.0, n_target_mixers=2),
+    "QMIX": dict(beta=0.0, n_target_mixers=1),
+}
+
+
+def measure(tree: Path, what: str, *args: str) -> dict[str, float]:
     """
     Run one measurement in a fresh process importing ``sb3_emix`` from ``tree``.
 
     :param tree: a checkout of the repository
-    :param what: ``"speed"`` or ``"memory"``
+    :param what: ``"learner"`` (with a name and JSON settings), ``"acting"`` or ``"memory"``
+    :param args: the learner's name and settings
     :return: the figures measured
     """
-    run = subprocess.run([sys.executable, "-c", MEASURE, str(tree), what], check=True, capture_output=True, text=True)
+    command = [sys.executable, "-c", MEASURE, str(tree), what, *args]
+    run = subprocess.run(command, check=True, capture_output=True, text=True)
     return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def speed(tree: Path) -> dict[str, float]:
+    """
+    Every learner setting (one process each) and the acting rate of ``tree``.
+
+    :param tree: a checkout of the repository
+    :return: the figures measured
+    """
+    figures: dict[str, float] = {}
+    for name, settings in LEARNER_SETTINGS.items():
+        figures.update(measure(tree, "learner", name, json.dumps(settings)))
+    figures.update(measure(tree, "acting"))
+    return figures
 
 
 def main() -> None:
@@ -118,7 +140,7 @@ def main() -> None:
             for _ in range(args.rounds):
                 # In turn, so that a slow spell of the machine falls on every commit alike.
                 for commit, tree in trees.items():
-                    figures = measure(tree, "speed")
+                    figures = speed(tree)
                     if args.memory:
                         figures.update(measure(tree, "memory"))
                     rounds[commit].append(figures)
