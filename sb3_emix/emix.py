@@ -66,8 +66,8 @@ class EMIX(OffPolicyAlgorithm):
         (Algorithm 1): ``"scaled"`` (the default, ours: standardised inputs and ``beta * rho_r *
         clip(E / rho_E, -3, 3)``, so that beta is the term's size relative to a typical per-step
         reward; chosen by the pre-registered comparison of docs/results.md) or ``"frozen"`` (the
-        paper's, literally: ``beta * E`` is added to the target, about 1e-5 of the reward with a
-        random surprise mixer)
+        paper's, literally: ``beta * E`` is added to the target, about 3e-5 of the reward on
+        simple_spread with a random surprise mixer)
     :param n_target_mixers: number m of target mixers; the TD target takes their minimum
     :param mixer: ``"qmix"`` (monotonic hypernetwork mixer) or ``"vdn"`` (sum)
     :param target_update_interval: collected episodes between target updates
