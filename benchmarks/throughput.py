@@ -44,6 +44,11 @@ RESULTS = "benchmarks/results/throughput.json"
 PARTS = ("env", "acting", "storing", "sampling", "forward", "backward", "optimizer", "logging")
 # The breakdown's methods: QMIX as in METHODS, EMIX with EMIX's own defaults (whatever they are now).
 BREAKDOWN_METHODS: dict[str, dict[str, Any]] = {"QMIX": METHODS["QMIX"], "EMIX (defaults)": {}}
+# The learner table's methods (measured in turns): EMIX's defaults first, as the issue's ratio is theirs.
+LEARNER_METHODS: dict[str, dict[str, Any]] = {
+    "EMIX (defaults)": {},
+    **{method: settings for method, settings in METHODS.items() if method != "EMIX"},
+}
 # Env copies of the acting table, in-process and with num_cpus=2.
 N_ENVS = (1, 2, 4, 8)
 
@@ -173,24 +178,50 @@ def learner_start_s(task: str) -> float:
     return start_learner(model)
 
 
-def learner_ms(task: str, settings: dict[str, Any], repeats: int) -> float:
+def learner_times(task: str, methods: dict[str, dict[str, Any]], repeats: int) -> dict[str, list[float]]:
     """
-    Milliseconds per gradient step on 32 episodes (median), sampling included.
+    Milliseconds of each gradient step on 32 episodes, sampling included, for several methods
+    measured in turns: one step of each per round, the order rotating between rounds, so that
+    the machine's drift and a method's place in the process fall alike on all of them (measured
+    one after another, a model measured after others ran up to 1.5x slower).
 
     :param task: preset name
-    :param settings: method settings (beta, n_target_mixers, mixer)
-    :param repeats: gradient steps to time
+    :param methods: method name -> settings (beta, n_target_mixers, mixer, surprise_update)
+    :param repeats: rounds (gradient steps per method)
+    :return: method -> one time per round, in round order
     """
-    model = model_for(task, learning_starts=10**9, **settings)
-    fill_buffer(model, 200)
-    for _ in range(3):
-        model.train(1, model.batch_size)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        model.train(1, model.batch_size)
-        times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+    models = {}
+    for method, settings in methods.items():
+        models[method] = model = model_for(task, learning_starts=10**9, **settings)
+        fill_buffer(model, 200)
+        for _ in range(3):
+            model.train(1, model.batch_size)
+    times: dict[str, list[float]] = {method: [] for method in methods}
+    names = list(methods)
+    for round_ in range(repeats):
+        shift = round_ % len(names)
+        for method in names[shift:] + names[:shift]:
+            start = time.perf_counter()
+            models[method].train(1, models[method].batch_size)
+            times[method].append(1000 * (time.perf_counter() - start))
+    return times
+
+
+def paired_ratio(numerator: list[float], denominator: list[float], seed: int = 0) -> dict[str, Any]:
+    """
+    Median of the per-round ratios of two methods' learner times, with a 95% bootstrap interval
+    (rounds resampled).
+
+    :param numerator: one time per round
+    :param denominator: the other method's time in the same rounds
+    :param seed: the resampling's seed
+    :return: ``{"median": ..., "ci95": [low, high], "rounds": n}``
+    """
+    ratios = np.asarray(numerator) / np.asarray(denominator)
+    rng = np.random.default_rng(seed)
+    medians = np.median(rng.choice(ratios, (10_000, len(ratios))), axis=1)
+    low, high = np.percentile(medians, [2.5, 97.5])
+    return {"median": float(np.median(ratios)), "ci95": [float(low), float(high)], "rounds": len(ratios)}
 
 
 class PartTimer:
@@ -446,11 +477,9 @@ def main() -> None:
         row["train_default_sps"] = row["train_EMIX_sequential_sps"]
         row["train_default_over_env_only"] = row["train_default_sps"] / row["env_only_sps"]
         row["learner_start_s"] = median_of(args.repeats, learner_start_s, task)
-        row["learner_ms"] = {
-            method: learner_ms(task, settings, max(5, int(20 * scale)))
-            for method, settings in METHODS.items()
-            if method != "TwinQMIX"
-        }
+        times = learner_times(task, LEARNER_METHODS, max(5, int(60 * scale)))
+        row["learner_ms"] = {method: statistics.median(values) for method, values in times.items()}
+        row["learner_ratio_EMIX_QMIX"] = paired_ratio(times["EMIX (defaults)"], times["QMIX"])
         results["tasks"][name] = row
         print(f"{name}: {json.dumps(row)}", flush=True)
     # Issue 9: where an episode's time goes at the paper's cadence, and acting over env copies.
@@ -502,15 +531,17 @@ def print_table(results: dict[str, Any]) -> None:
     print(f"\nload average (1, 5, 15 min): {loads}")
     print(
         "\n| task | env only (steps/s) | acting (steps/s) | train, 1 step/episode | train, 1 step/4 episodes "
-        "| train / env only | learner EMIX (ms) | learner QMIX (ms) | learner VDN (ms) |"
+        "| train / env only | learner EMIX (ms) | learner QMIX (ms) | learner TwinQMIX (ms) | learner VDN (ms) "
+        "| EMIX / QMIX, paired [95% CI] |"
     )
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for name, row in results["tasks"].items():
-        learner = row["learner_ms"]
+        learner, ratio = row["learner_ms"], row["learner_ratio_EMIX_QMIX"]
         print(
             f"| {name} | {row['env_only_sps']:.0f} | {row['acting_sps']:.0f} | {row['train_default_sps']:.0f} "
             f"| {row['train_every_4_episodes_sps']:.0f} | {row['train_default_over_env_only']:.2f} "
-            f"| {learner['EMIX']:.1f} | {learner['QMIX']:.1f} | {learner['VDN']:.1f} |"
+            f"| {learner['EMIX (defaults)']:.1f} | {learner['QMIX']:.1f} | {learner['TwinQMIX']:.1f} "
+            f"| {learner['VDN']:.1f} | {ratio['median']:.2f} [{ratio['ci95'][0]:.2f}, {ratio['ci95'][1]:.2f}] |"
         )
     print(
         "\n| task | method | env only (steps/s) | train, sequential (steps/s) | train, overlap_learning (steps/s) "

@@ -403,7 +403,9 @@ class EMIX(OffPolicyAlgorithm):
         """
         self.policy.set_training_mode(False)
         hidden, prev = self._last_rnn_states
-        agent = self._acting_agent()
+        # The acting weights do not change within a rollout (training happens between rollouts,
+        # or in the learner process on the policy's agent, not on the acting copy).
+        agent = self._acting_agent().for_acting(env.num_envs)
         n_steps = n_episodes = 0
         # Steps counted in num_timesteps but not yet in the buffer's episodes in progress (this
         # step's, between the count and the record).

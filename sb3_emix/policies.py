@@ -65,6 +65,13 @@ def removed_reading_message(reading: str, loading: bool = False) -> str:
     return f"{message} A model trained with it cannot be loaded by this version of sb3_emix."
 
 
+# RNNAgent.for_acting acts in numpy up to this many agents in all (env copies x agents): above it,
+# numpy's OpenBLAS takes a second thread for the GRU's products (48 rows: CPU time twice the wall
+# time), which would compete with the learner process for the other core, and torch's per-op
+# overhead matters less.
+NUMPY_STEP_MAX_ROWS = 24
+
+
 class RNNAgent(nn.Module):
     """
     The agent network shared by all agents: Linear -> ReLU -> GRU -> Linear.
@@ -140,6 +147,75 @@ class RNNAgent(nn.Module):
             rnn.bias_hh_l0,
         )
         return self.fc2(h).reshape(e, n, self.n_actions), h.reshape(e, n, self.hidden_dim)
+
+    def for_acting(self, n_envs: int) -> RNNAgent | AgentSnapshot:
+        """
+        What to act with for a while in which the weights do not change (one rollout, one
+        ``predict`` call): an :class:`AgentSnapshot` on the CPU for up to
+        ``NUMPY_STEP_MAX_ROWS`` agents in all, else the agent itself.
+
+        :param n_envs: env copies acted for at each step
+        :return: an object whose ``step`` is :meth:`step`'s
+        """
+        if self.fc1.weight.device.type == "cpu" and n_envs * self.n_agents <= NUMPY_STEP_MAX_ROWS:
+            return AgentSnapshot(self)
+        return self
+
+
+class AgentSnapshot:
+    """
+    :meth:`RNNAgent.step` in numpy, on a copy of the agent's weights taken at construction.
+
+    Acting is one such step per joint env step, and for a few agents torch's per-op overhead
+    is most of it: 230 us per step in torch against 45 us here (simple_spread, N=3), out of an
+    acting process's 1.2 ms per joint step. It computes nn.GRU's equations (gates r, z, n); the
+    Q-values agree with the torch step to float32 rounding.
+
+    :param agent: the agent whose weights it copies (on the CPU)
+    """
+
+    def __init__(self, agent: RNNAgent) -> None:
+        with th.no_grad():
+            weight, bias = agent.fc1.weight.numpy(), agent.fc1.bias.numpy()
+            rnn = agent.rnn
+            o = weight.shape[1] - agent.n_actions - agent.n_agents
+            self.n_actions, self.hidden_dim = agent.n_actions, agent.hidden_dim
+            self.obs_weight = np.ascontiguousarray(weight[:, :o].T)  # [O, H]
+            # Row 0: no previous action (an episode start); row a + 1: action a's column of fc1.
+            self.action_rows = np.vstack([np.zeros_like(bias), weight[:, o : o + agent.n_actions].T])
+            self.agent_rows = weight[:, o + agent.n_actions :].T + bias  # [N, H], fc1's bias included
+            self.input_weight = np.ascontiguousarray(rnn.weight_ih_l0.numpy().T)  # [H, 3H]
+            self.hidden_weight = np.ascontiguousarray(rnn.weight_hh_l0.numpy().T)
+            self.input_bias, self.hidden_bias = rnn.bias_ih_l0.numpy().copy(), rnn.bias_hh_l0.numpy().copy()
+            self.q_weight, self.q_bias = np.ascontiguousarray(agent.fc2.weight.numpy().T), agent.fc2.bias.numpy().copy()
+
+    def step(self, obs: th.Tensor, prev_actions: th.Tensor, hidden: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        One time step, as :meth:`RNNAgent.step`.
+
+        :param obs: [E, N, O] observations (CPU)
+        :param prev_actions: [E, N] previous actions (-1 at an episode start)
+        :param hidden: [E, N, H] hidden state
+        :return: Q-values [E, N, A] and the new hidden state [E, N, H]
+        """
+        e, n, o = obs.shape
+        size = self.hidden_dim
+        x = obs.numpy().reshape(e * n, o).astype(self.obs_weight.dtype, copy=False) @ self.obs_weight
+        x += np.tile(self.agent_rows, (e, 1))
+        x += self.action_rows[prev_actions.numpy().reshape(e * n) + 1]
+        np.maximum(x, 0.0, out=x)
+        h = hidden.numpy().reshape(e * n, size)
+        gates_x = x @ self.input_weight
+        gates_x += self.input_bias
+        gates_h = h @ self.hidden_weight
+        gates_h += self.hidden_bias
+        reset_update = gates_x[:, : 2 * size] + gates_h[:, : 2 * size]
+        reset_update = 1.0 / (1.0 + np.exp(-reset_update))
+        new = np.tanh(gates_x[:, 2 * size :] + reset_update[:, :size] * gates_h[:, 2 * size :])
+        h = new + reset_update[:, size:] * (h - new)
+        q = h @ self.q_weight
+        q += self.q_bias
+        return th.from_numpy(q.reshape(e, n, self.n_actions)), th.from_numpy(h.reshape(e, n, size))
 
 
 class HeadLinear(nn.Module):
@@ -786,7 +862,8 @@ class EMIXPolicy(BasePolicy):
             prev = th.as_tensor(np.asarray(state[1]), device=self.device, dtype=th.long)
         if episode_start is not None:
             hidden, prev = self.reset_states(hidden, prev, np.asarray(episode_start, dtype=bool).reshape(n))
-        actions_th, hidden = self.act(obs.float(), action_mask, hidden, prev, epsilon)
+        agent = self.agent.for_acting(n)
+        actions_th, hidden = self.act(obs.float(), action_mask, hidden, prev, epsilon, agent)
         actions = actions_th.cpu().numpy()
         next_state = (hidden.cpu().numpy(), actions)
         return (actions if vectorized else actions[0]), next_state
@@ -798,7 +875,7 @@ class EMIXPolicy(BasePolicy):
         hidden: th.Tensor,
         prev_actions: th.Tensor,
         epsilon: float = 0.0,
-        agent: RNNAgent | None = None,
+        agent: RNNAgent | AgentSnapshot | None = None,
     ) -> tuple[th.Tensor, th.Tensor]:
         """
         One step of per-agent epsilon-greedy acting; masked actions are never chosen.
@@ -808,8 +885,8 @@ class EMIXPolicy(BasePolicy):
         :param hidden: [E, N, H] GRU state
         :param prev_actions: [E, N] previous actions (-1 at an episode start)
         :param epsilon: probability that an agent acts uniformly among its available actions
-        :param agent: the agent network to act with (default: this policy's; ``overlap_learning``
-            acts with a copy while the policy's is being trained)
+        :param agent: the agent network to act with, or its :meth:`RNNAgent.for_acting` (default:
+            this policy's; ``overlap_learning`` acts with a copy while the policy's is being trained)
         :return: actions [E, N] and the new hidden state
         """
         with th.no_grad():

@@ -11,7 +11,7 @@ from conftest import toy_model
 from toy_env import ToyEnv
 
 from sb3_emix.buffers import EpisodeBatch
-from sb3_emix.policies import QMixer, SurpriseMixer
+from sb3_emix.policies import AgentSnapshot, QMixer, SurpriseMixer
 
 
 def collected(model, steps: int = 120) -> EpisodeBatch:
@@ -189,16 +189,19 @@ def test_padded_steps_change_neither_loss_nor_gradients():
         th.testing.assert_close(g, gp)
 
 
+@pytest.mark.parametrize("n_envs", [64, 2])  # the torch step, and the numpy snapshot's
 @pytest.mark.parametrize("epsilon", [0.0, 0.5, 1.0])
-def test_unavailable_actions_are_never_chosen_when_acting(epsilon):
+def test_unavailable_actions_are_never_chosen_when_acting(epsilon, n_envs):
     model = toy_model(ToyEnv(n_agents=3, n_actions=6))
     policy = model.policy
+    agent = policy.agent.for_acting(n_envs)
+    assert isinstance(agent, AgentSnapshot) == (n_envs == 2)
     th.manual_seed(0)
-    action_mask = th.rand(64, 3, 6) < 0.4
+    action_mask = th.rand(n_envs, 3, 6) < 0.4
     action_mask[..., 5] = True
-    hidden, prev = policy.initial_state(64)
+    hidden, prev = policy.initial_state(n_envs)
     for _ in range(5):
-        actions, hidden = policy.act(th.randn(64, 3, 4), action_mask, hidden, prev, epsilon)
+        actions, hidden = policy.act(th.randn(n_envs, 3, 4), action_mask, hidden, prev, epsilon, agent)
         assert action_mask.gather(-1, actions.unsqueeze(-1)).all()
         prev = actions
 
@@ -264,18 +267,46 @@ def test_scalar_branch_shortcut_matches_the_dense_layers_and_their_gradients():
         th.testing.assert_close(g, e, rtol=1e-4, atol=1e-6 * e.abs().max().item())
 
 
-def test_agent_step_matches_the_sequence_forward():
+@pytest.mark.parametrize("snapshot", [False, True])
+def test_agent_step_matches_the_sequence_forward(snapshot):
     model = toy_model(ToyEnv(n_agents=3, n_actions=4))
     agent = model.policy.agent
     th.manual_seed(0)
+    with th.no_grad():  # weights away from their initial scale, so every term shows
+        for param in agent.parameters():
+            param.normal_()
+    stepper = agent.for_acting(2) if snapshot else agent
+    assert isinstance(stepper, AgentSnapshot) == snapshot
     obs = th.randn(2, 5, 3, 4)
     prev = th.randint(-1, 4, (2, 5, 3))
+    assert (prev == -1).any() and (prev >= 0).any()
     q_seq, h_seq = agent(obs, prev)
     hidden = th.zeros(2, 3, agent.hidden_dim)
     for t in range(5):
-        q, hidden = agent.step(obs[:, t], prev[:, t], hidden)
-        th.testing.assert_close(q, q_seq[:, t], rtol=1e-5, atol=1e-6)
-    th.testing.assert_close(hidden, h_seq, rtol=1e-5, atol=1e-6)
+        q, hidden = stepper.step(obs[:, t], prev[:, t], hidden)
+        th.testing.assert_close(q, q_seq[:, t], rtol=1e-5, atol=1e-5)
+    th.testing.assert_close(hidden, h_seq, rtol=1e-5, atol=1e-5)
+
+
+def test_a_snapshot_keeps_the_weights_it_was_taken_with_and_each_rollout_takes_a_new_one():
+    model = toy_model(ToyEnv(n_agents=2, n_actions=3), exploration_initial_eps=0.0, exploration_final_eps=0.0)
+    agent = model.policy.agent
+    obs, prev = th.randn(1, 2, 4), th.zeros(1, 2, dtype=th.long)
+    hidden = th.zeros(1, 2, agent.hidden_dim)
+    snapshot = agent.for_acting(1)
+    before, _ = snapshot.step(obs, prev, hidden)
+    with th.no_grad():
+        agent.fc2.bias.add_(1.0)
+    th.testing.assert_close(snapshot.step(obs, prev, hidden)[0], before)
+    buffer = model.replay_buffer
+    for favoured in (2, 1):  # one toy episode (6 steps) per learn(), learning not started
+        with th.no_grad():
+            agent.fc2.bias.zero_()[favoured] = 1e3
+        with warnings.catch_warnings():  # that learning has not started is the point
+            warnings.simplefilter("ignore")
+            model.learn(6, reset_num_timesteps=False)
+        last = buffer.size() - 1
+        assert (buffer.storage["actions"][last, : buffer.lengths[last]] == favoured).all()
 
 
 def test_chunked_backward_gives_the_whole_batch_gradient_step(tmp_path, monkeypatch):

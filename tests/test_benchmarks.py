@@ -30,7 +30,7 @@ def throughput(monkeypatch):
     module = load_throughput()
     for name in ["env_only", "acting_only", "training"]:
         monkeypatch.setattr(module, name, lambda *args, **kwargs: 1000.0)
-    monkeypatch.setattr(module, "learner_ms", lambda *args, **kwargs: 1.0)
+    monkeypatch.setattr(module, "learner_times", lambda task, methods, repeats: {m: [1.0] * repeats for m in methods})
     monkeypatch.setattr(module, "learner_start_s", lambda *args, **kwargs: 1.0)
     ms = {**dict.fromkeys(module.PARTS, 1.0), "other": 1.0}
     breakdown = {"settings": {}, "episodes": 1, "gradient_steps": 1, "steps_per_s": 1.0, "wall_ms": 9.0, "ms": ms}
@@ -116,3 +116,10 @@ def test_the_learning_report_pairs_runs_by_seed():
     table = learning_report.paired_table(rows, ["t"], ["TwinQMIX", "EMIX-scaled"], "TwinQMIX")
     # mean 3, sd sqrt(2.5), t(0.975, 4) = 2.776: half-width 1.963
     assert "| t | 0.000 | 3.000 | EMIX-scaled | 5 | +3.000 [+1.037, +4.963] | 0.0625 |" in table
+
+
+def test_paired_ratio_is_the_median_of_the_per_round_ratios():
+    module = load_throughput()
+    ratio = module.paired_ratio([2.0, 3.0, 8.0], [1.0, 1.0, 2.0])
+    assert ratio["median"] == 3.0 and ratio["rounds"] == 3
+    assert 2.0 <= ratio["ci95"][0] <= 3.0 <= ratio["ci95"][1] <= 4.0
