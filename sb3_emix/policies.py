@@ -104,7 +104,8 @@ class RNNAgent(nn.Module):
         """
         o, a = obs.shape[-1], self.n_actions
         weight = self.fc1.weight  # [H, O + A + N]
-        action_columns = F.pad(weight[:, o : o + a], (1, 0)).t()  # [A + 1, H], row 0 = no action
+        # [A + 1, H], row 0 = no action; contiguous, since a lookup in the transposed view took 8x longer.
+        action_columns = F.pad(weight[:, o : o + a], (1, 0)).t().contiguous()
         x = F.linear(obs, weight[:, :o], self.fc1.bias) + F.embedding(prev_actions + 1, action_columns)
         return F.relu(x + weight[:, o + a :].t())  # agent-id column n for agent n
 
