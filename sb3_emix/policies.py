@@ -7,6 +7,7 @@ batched matrix product instead of a Python loop.
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Any
 
@@ -168,7 +169,7 @@ class AgentSnapshot:
     :meth:`RNNAgent.step` in numpy, on a copy of the agent's weights taken at construction.
 
     Acting is one such step per joint env step, and for a few agents torch's per-op overhead
-    is most of it: 230 us per step in torch against 45 us here (simple_spread, N=3), out of an
+    is most of it: 225 us per step in torch against 60 us here (simple_spread, N=3), out of an
     acting process's 1.2 ms per joint step. It computes nn.GRU's equations (gates r, z, n); the
     Q-values agree with the torch step to float32 rounding.
 
@@ -176,19 +177,20 @@ class AgentSnapshot:
     """
 
     def __init__(self, agent: RNNAgent) -> None:
-        with th.no_grad():
-            weight, bias = agent.fc1.weight.numpy(), agent.fc1.bias.numpy()
-            rnn = agent.rnn
-            o = weight.shape[1] - agent.n_actions - agent.n_agents
-            self.n_actions, self.hidden_dim = agent.n_actions, agent.hidden_dim
-            self.obs_weight = np.ascontiguousarray(weight[:, :o].T)  # [O, H]
-            # Row 0: no previous action (an episode start); row a + 1: action a's column of fc1.
-            self.action_rows = np.vstack([np.zeros_like(bias), weight[:, o : o + agent.n_actions].T])
-            self.agent_rows = weight[:, o + agent.n_actions :].T + bias  # [N, H], fc1's bias included
-            self.input_weight = np.ascontiguousarray(rnn.weight_ih_l0.numpy().T)  # [H, 3H]
-            self.hidden_weight = np.ascontiguousarray(rnn.weight_hh_l0.numpy().T)
-            self.input_bias, self.hidden_bias = rnn.bias_ih_l0.numpy().copy(), rnn.bias_hh_l0.numpy().copy()
-            self.q_weight, self.q_bias = np.ascontiguousarray(agent.fc2.weight.numpy().T), agent.fc2.bias.numpy().copy()
+        def array(param: th.Tensor) -> np.ndarray:
+            return param.detach().numpy()
+
+        weight, bias, rnn = array(agent.fc1.weight), array(agent.fc1.bias), agent.rnn
+        o, a = weight.shape[1] - agent.n_actions - agent.n_agents, agent.n_actions
+        self.n_actions, self.hidden_dim = a, agent.hidden_dim
+        self.obs_weight = np.ascontiguousarray(weight[:, :o].T)  # [O, H]
+        # Row 0: no previous action (an episode start); row a + 1: action a's column of fc1.
+        self.action_rows = np.vstack([np.zeros_like(bias), weight[:, o : o + a].T])
+        self.agent_rows = weight[:, o + a :].T + bias  # [N, H], fc1's bias included
+        self.input_weight = np.ascontiguousarray(array(rnn.weight_ih_l0).T)  # [H, 3H]
+        self.hidden_weight = np.ascontiguousarray(array(rnn.weight_hh_l0).T)
+        self.input_bias, self.hidden_bias = array(rnn.bias_ih_l0).copy(), array(rnn.bias_hh_l0).copy()
+        self.q_weight, self.q_bias = np.ascontiguousarray(array(agent.fc2.weight).T), array(agent.fc2.bias).copy()
 
     def step(self, obs: th.Tensor, prev_actions: th.Tensor, hidden: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
@@ -693,7 +695,8 @@ class EMIXPolicy(BasePolicy):
     :param hypernet_dim: QMIX hypernetwork hidden size
     :param surprise_hidden_dim: width of the surprise mixer
     :param optimizer_class: optimizer (RMSprop, as in the paper, or e.g. ``th.optim.Adam``)
-    :param optimizer_kwargs: optimizer arguments; RMSprop defaults to ``alpha=0.99, eps=1e-5``
+    :param optimizer_kwargs: optimizer arguments; RMSprop defaults to ``alpha=0.99, eps=1e-5``, and
+        every optimizer that takes ``foreach`` to ``foreach=True``
     """
 
     def __init__(
@@ -736,6 +739,10 @@ class EMIXPolicy(BasePolicy):
         if optimizer_class is th.optim.RMSprop:
             # The paper's RMSprop settings (PyMARL's), unless overridden one by one.
             optimizer_kwargs = {"alpha": 0.99, "eps": 1e-5, **(optimizer_kwargs or {})}
+        if "foreach" in inspect.signature(optimizer_class).parameters:
+            # torch updates the parameters one by one on the CPU unless asked (foreach is its
+            # default on CUDA only): the foreach form took 0.79 ms per step against 1.32, same result.
+            optimizer_kwargs = {"foreach": True, **(optimizer_kwargs or {})}
         super().__init__(
             observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs
         )
@@ -892,6 +899,16 @@ class EMIXPolicy(BasePolicy):
         """
         with th.no_grad():
             q, hidden = (self.agent if agent is None else agent).step(obs, prev_actions, hidden)
+            if isinstance(agent, AgentSnapshot):
+                # The same choice in numpy, for the snapshot's few rows (torch's noise, so one seed
+                # gives the same actions either way).
+                mask = action_mask.numpy()
+                actions = np.where(mask, q.numpy(), -np.inf).argmax(-1)
+                if epsilon > 0:
+                    random = np.where(mask, th.rand(mask.shape).numpy(), -1.0).argmax(-1)
+                    explore = th.rand(actions.shape).numpy() < epsilon
+                    actions = np.where(explore, random, actions)
+                return th.from_numpy(actions), hidden
             actions = q.masked_fill(~action_mask, -math.inf).argmax(-1)
             if epsilon > 0:
                 # argmax of uniform noise over the available actions is a uniform valid action.

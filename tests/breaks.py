@@ -2,7 +2,7 @@
 
     python tests/breaks.py            # every break; exit status 1 if one goes unnoticed
 
-Each break is a textual change to ``sb3_emix/loss.py`` or ``sb3_emix/policies.py`` in a copy of
+Each break is a textual change to ``sb3_emix/loss.py``, ``policies.py`` or ``emix.py`` in a copy of
 the repository (the working tree is never touched, so runs in progress are not disturbed). A
 break is *caught* when one of :data:`TESTS` fails against the broken copy.
 """
@@ -24,7 +24,7 @@ TESTS = [
     "tests/test_invariants.py",
     "tests/test_ownership.py",
 ]
-LOSS, POLICIES = "sb3_emix/loss.py", "sb3_emix/policies.py"
+LOSS, POLICIES, EMIX = "sb3_emix/loss.py", "sb3_emix/policies.py", "sb3_emix/emix.py"
 # (name, file, [(original text, its broken replacement), ...])
 BREAKS = [
     ("min -> max over target mixers", LOSS, [(".min(0).values", ".max(0).values")]),
@@ -65,6 +65,17 @@ BREAKS = [
     ("gradient clipping removed", LOSS,
      [("clip_grad_norm_(policy.online_parameters, settings.max_grad_norm)",
        "clip_grad_norm_(policy.online_parameters, float('inf'))")]),
+    # Acting in numpy (AgentSnapshot).
+    ("numpy acting: reset and update gates swapped", POLICIES,
+     [("reset_update[:, :size] * gates_h", "reset_update[:, size:] * gates_h")]),
+    ("numpy acting: the previous action's row off by one", POLICIES,
+     [("self.action_rows[prev_actions.numpy().reshape(e * n) + 1]",
+       "self.action_rows[prev_actions.numpy().reshape(e * n)]")]),
+    ("numpy acting: masked actions allowed", POLICIES,
+     [("actions = np.where(mask, q.numpy(), -np.inf).argmax(-1)", "actions = q.numpy().argmax(-1)")]),
+    ("acting weights taken once, not at every rollout", EMIX,
+     [("agent = self._acting_agent().for_acting(env.num_envs)",
+       "agent = self.__dict__.setdefault('_stale', self._acting_agent().for_acting(env.num_envs))")]),
 ]  # fmt: skip
 
 

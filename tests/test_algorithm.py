@@ -206,6 +206,31 @@ def test_unavailable_actions_are_never_chosen_when_acting(epsilon, n_envs):
         prev = actions
 
 
+@pytest.mark.parametrize("epsilon", [0.0, 0.3, 1.0])
+def test_the_numpy_snapshot_acts_as_the_torch_agent_does(epsilon):
+    model = toy_model(ToyEnv(n_agents=3, n_actions=6))
+    policy, agent = model.policy, model.policy.agent
+    th.manual_seed(0)
+    with th.no_grad():
+        for param in agent.parameters():
+            param.normal_()
+    action_mask = th.rand(4, 3, 6) < 0.5
+    action_mask[..., 5] = True
+    obs, prev = th.randn(4, 3, 4), th.randint(-1, 6, (4, 3))
+    hidden = th.randn(4, 3, agent.hidden_dim)
+    chosen = []
+    for stepper in (agent, agent.for_acting(4)):
+        th.manual_seed(1)  # the same exploration noise for both
+        chosen.append(policy.act(obs, action_mask, hidden, prev, epsilon, stepper))
+    assert isinstance(stepper, AgentSnapshot)
+    (torch_actions, torch_hidden), (numpy_actions, numpy_hidden) = chosen
+    assert th.equal(torch_actions, numpy_actions)
+    th.testing.assert_close(torch_hidden, numpy_hidden, rtol=1e-5, atol=1e-5)
+    greedy = policy.act(obs, action_mask, hidden, prev, 0.0, agent)[0]
+    explored = (numpy_actions != greedy).float().mean()
+    assert (explored == 0) if epsilon == 0 else (0 < explored < 1)
+
+
 def test_unavailable_actions_are_never_chosen_as_next_action_in_the_target():
     model = toy_model(ToyEnv(masks=True), beta=0.0, n_target_mixers=1)
     batch = collected(model)
