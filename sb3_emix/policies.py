@@ -169,8 +169,8 @@ class AgentSnapshot:
     :meth:`RNNAgent.step` in numpy, on a copy of the agent's weights taken at construction.
 
     Acting is one such step per joint env step, and for a few agents torch's per-op overhead
-    is most of it: 225 us per step in torch against 60 us here (simple_spread, N=3), out of an
-    acting process's 1.2 ms per joint step. It computes nn.GRU's equations (gates r, z, n); the
+    is most of it: 225 us per step in torch against 60 us here (simple_spread, N=3), out of the
+    1.2 ms an acting process took per joint step before. It computes nn.GRU's equations (gates r, z, n); the
     Q-values agree with the torch step to float32 rounding.
 
     :param agent: the agent whose weights it copies (on the CPU)

@@ -1,8 +1,9 @@
 #!/bin/bash
-# Issue 19's second pass, after its last two changes (foreach optimizers, the numpy epsilon-greedy choice), on a quiet machine (nothing else running), one after another: the
-# learner and acting before/after this pass (e3237b8, the end of the first), throughput.py, the
-# main job now (its before is run2.sh's), and the JaxMARL-cadence row.
-# BEFORE: a worktree of f7edd96. Run from the repository root: MAIN=$PWD BEFORE=... bash run2.sh
+# Issue 19's second pass after its last two changes (foreach optimizers, the numpy epsilon-greedy
+# choice), on a quiet machine (nothing else running), one after another: the learner and acting
+# before/after this pass (e3237b8, the end of the first), throughput.py, the main job now (its
+# "before" is run2.sh's) and the JaxMARL-cadence row; then, by hand, overlap_rates.py --rounds 5.
+# Run from the repository root: MAIN=$PWD bash run3.sh
 set -eu
 cd "$MAIN"
 . .venv/bin/activate
