@@ -67,9 +67,9 @@ def removed_reading_message(reading: str, loading: bool = False) -> str:
 
 
 # RNNAgent.for_acting acts in numpy up to this many agents in all (env copies x agents): above it,
-# numpy's OpenBLAS takes a second thread for the GRU's products (48 rows: CPU time twice the wall
-# time), which would compete with the learner process for the other core, and torch's per-op
-# overhead matters less.
+# numpy's OpenBLAS takes a second thread for the GRU's products unless OMP_NUM_THREADS or
+# OPENBLAS_NUM_THREADS says otherwise (48 rows: CPU time twice the wall time), which would compete
+# with the learner process for the other core, and torch's per-op overhead matters less.
 NUMPY_STEP_MAX_ROWS = 24
 
 
@@ -105,7 +105,7 @@ class RNNAgent(nn.Module):
         """
         o, a = obs.shape[-1], self.n_actions
         weight = self.fc1.weight  # [H, O + A + N]
-        # [A + 1, H], row 0 = no action; contiguous, since a lookup in the transposed view took 8x longer.
+        # [A + 1, H], row 0 = no action; contiguous, since a lookup in the transposed view took 10x longer.
         action_columns = F.pad(weight[:, o : o + a], (1, 0)).t().contiguous()
         x = F.linear(obs, weight[:, :o], self.fc1.bias) + F.embedding(prev_actions + 1, action_columns)
         return F.relu(x + weight[:, o + a :].t())  # agent-id column n for agent n
@@ -169,9 +169,10 @@ class AgentSnapshot:
     :meth:`RNNAgent.step` in numpy, on a copy of the agent's weights taken at construction.
 
     Acting is one such step per joint env step, and for a few agents torch's per-op overhead
-    is most of it: 225 us per step in torch against 60 us here (simple_spread, N=3), out of the
-    1.2 ms an acting process took per joint step before. It computes nn.GRU's equations (gates r, z, n); the
-    Q-values agree with the torch step to float32 rounding.
+    is most of it: 156 us per step in torch against 59 us here (simple_spread, N=3;
+    benchmarks/results/issue19/micro.py), out of the 1.2 ms an acting process took per joint
+    step before. It computes nn.GRU's equations (gates r, z, n); the Q-values agree with the
+    torch step to float32 rounding.
 
     :param agent: the agent whose weights it copies (on the CPU)
     """
@@ -182,7 +183,6 @@ class AgentSnapshot:
 
         weight, bias, rnn = array(agent.fc1.weight), array(agent.fc1.bias), agent.rnn
         o, a = weight.shape[1] - agent.n_actions - agent.n_agents, agent.n_actions
-        self.n_actions, self.hidden_dim = a, agent.hidden_dim
         self.obs_weight = np.ascontiguousarray(weight[:, :o].T)  # [O, H]
         # Row 0: no previous action (an episode start); row a + 1: action a's column of fc1.
         self.action_rows = np.vstack([np.zeros_like(bias), weight[:, o : o + a].T])
@@ -202,7 +202,7 @@ class AgentSnapshot:
         :return: Q-values [E, N, A] and the new hidden state [E, N, H]
         """
         e, n, o = obs.shape
-        size = self.hidden_dim
+        size = self.hidden_weight.shape[0]
         x = obs.numpy().reshape(e * n, o).astype(self.obs_weight.dtype, copy=False) @ self.obs_weight
         x += np.tile(self.agent_rows, (e, 1))
         x += self.action_rows[prev_actions.numpy().reshape(e * n) + 1]
@@ -218,7 +218,7 @@ class AgentSnapshot:
         h = new + reset_update[:, size:] * (h - new)
         q = h @ self.q_weight
         q += self.q_bias
-        return th.from_numpy(q.reshape(e, n, self.n_actions)), th.from_numpy(h.reshape(e, n, size))
+        return th.from_numpy(q.reshape(e, n, -1)), th.from_numpy(h.reshape(e, n, size))
 
 
 class HeadLinear(nn.Module):
@@ -741,7 +741,7 @@ class EMIXPolicy(BasePolicy):
             optimizer_kwargs = {"alpha": 0.99, "eps": 1e-5, **(optimizer_kwargs or {})}
         if "foreach" in inspect.signature(optimizer_class).parameters:
             # torch updates the parameters one by one on the CPU unless asked (foreach is its
-            # default on CUDA only): the foreach form took 0.79 ms per step against 1.32, same result.
+            # default on CUDA only): RMSprop's foreach step took 0.41 ms against 0.62, same result.
             optimizer_kwargs = {"foreach": True, **(optimizer_kwargs or {})}
         super().__init__(
             observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs

@@ -426,7 +426,7 @@ def test_rmsprop_keeps_the_paper_settings_unless_overridden():
 
 
 def test_optimizers_update_all_parameters_at_once_unless_told_otherwise():
-    # foreach is torch's default on CUDA only; on the CPU the per-parameter loop took 1.7x longer.
+    # foreach is torch's default on CUDA only; on the CPU the per-parameter loop took 1.5x longer.
     for optimizer_class in (th.optim.RMSprop, th.optim.Adam):
         model = toy_model(policy_kwargs=dict(optimizer_class=optimizer_class))
         assert model.policy.optimizer.param_groups[0]["foreach"] is True
