@@ -397,34 +397,6 @@ def scalar_relu_tables(layer: nn.Linear, weight: th.Tensor) -> tuple[th.Tensor, 
     return threshold.detach()[order].contiguous(), table_a, table_b
 
 
-def scalar_relu_apply(x: th.Tensor, tables: tuple[th.Tensor, th.Tensor, th.Tensor]) -> th.Tensor:
-    """
-    Evaluate the function of :func:`scalar_relu_tables` at ``x``.
-
-    :param x: [...] scalar inputs
-    :param tables: what :func:`scalar_relu_tables` returned
-    :return: [..., O]
-    """
-    thresholds, table_a, table_b = tables
-    k = th.searchsorted(thresholds, x.detach().reshape(-1).contiguous())
-    # index_select, not table[k]: several times faster than advanced indexing on the CPU.
-    out = th.addcmul(table_b.index_select(0, k), x.reshape(-1, 1), table_a.index_select(0, k))
-    return out.reshape(*x.shape, table_a.shape[1])
-
-
-def scalar_relu_linear(x: th.Tensor, layer: nn.Linear, weight: th.Tensor) -> th.Tensor:
-    """
-    ``F.linear(F.relu(layer(x[..., None])), weight)`` for a scalar input, in O(H) per element
-    (see :func:`scalar_relu_tables`).
-
-    :param x: [...] scalar inputs
-    :param layer: the ``Linear(1, H)`` before the ReLU
-    :param weight: [O, H] the weight applied after the ReLU
-    :return: [..., O]
-    """
-    return scalar_relu_apply(x, scalar_relu_tables(layer, weight))
-
-
 class SurpriseMixer(nn.Module):
     """
     EMIX's surprise value function V_surp, evaluated per agent with shared weights.
@@ -483,15 +455,40 @@ class SurpriseMixer(nn.Module):
             self._table_cache = (tuple(p.detach().clone() for p in sources), tables)
         return tables
 
-    def _step_inputs(self, state: th.Tensor, sigma: th.Tensor, sigma_tables: Any) -> th.Tensor:
-        """[..., N, H]: the state's and the observation std's shares of the first layer."""
+    def _pre_activation(self, state: th.Tensor, steps: th.Tensor, sigma: th.Tensor, q: th.Tensor) -> th.Tensor:
+        """
+        main_net's first layer before its ReLU, for every agent-step: the state's share (one
+        product per step, not per agent) plus the sigma and q branches' shares, each a table row
+        times the input plus another row (:func:`scalar_relu_tables`). The five rows of an
+        agent-step are gathered and summed in one ``F.embedding_bag`` call (a weighted sum of
+        rows), one pass over the [..., N, H] result where separate lookups, multiply-adds and
+        additions took six.
+
+        :param state: [M, S] the states of M steps
+        :param steps: [...] which of the M steps each row of ``sigma`` and ``q`` is at
+        :param sigma: [..., N] observation stds
+        :param q: [..., N] chosen Q-values
+        :return: [..., N, H]
+        """
+        (sigma_thresholds, *sigma_tables), (q_thresholds, *q_tables) = self._tables()
         first, h = self.main_net[0], self.state_net[0].out_features
-        state_share = F.linear(self.state_net(state), first.weight[:, :h], first.bias).unsqueeze(-2)
-        return state_share + scalar_relu_apply(sigma, sigma_tables)
+        state_share = F.linear(self.state_net(state), first.weight[:, :h], first.bias)  # [M, H]
+        # One table: the steps' state shares, then each branch's slope and intercept rows.
+        table = th.cat([state_share, *sigma_tables, *q_tables])
+        sigma_at, q_at = len(state_share), len(state_share) + 2 * len(sigma_tables[0])
+        sigma_rows = th.searchsorted(sigma_thresholds, sigma.detach().contiguous()) + sigma_at
+        q_rows = th.searchsorted(q_thresholds, q.detach().contiguous()) + q_at
+        rows = [steps.unsqueeze(-1).expand_as(q), sigma_rows, sigma_rows + len(sigma_tables[0])]
+        rows += [q_rows, q_rows + len(q_tables[0])]
+        one = th.ones_like(q)
+        weights = th.stack([one, sigma, one, q, one], -1).reshape(-1, 5)
+        pre = F.embedding_bag(th.stack(rows, -1).reshape(-1, 5), table, mode="sum", per_sample_weights=weights)
+        return pre.reshape(*q.shape, h)
 
     def _energy(self, pre: th.Tensor, alive: th.Tensor) -> th.Tensor:
         """Log-sum-exp over alive agents of V, from the first layer's pre-activation [..., N, H]."""
-        v = self.main_net[2](F.relu(pre)).squeeze(-1)  # [..., N]
+        # In place: the pre-activation is a temporary here, and a fresh [..., N, H] block costs a pass.
+        v = self.main_net[2](F.relu(pre, inplace=True)).squeeze(-1)  # [..., N]
         any_alive = alive.any(-1, keepdim=True)
         # Filling all-dead rows with 0 (not -inf) keeps logsumexp and its gradient finite there.
         v = v.masked_fill(~alive, -math.inf).masked_fill(~any_alive, 0.0)
@@ -505,8 +502,9 @@ class SurpriseMixer(nn.Module):
         :param alive: [..., N] bool, agents present at that step
         :return: [...] energy, logsumexp over alive agents of V[..., n]
         """
-        sigma_tables, q_tables = self._tables()
-        pre = self._step_inputs(state, sigma, sigma_tables) + scalar_relu_apply(q, q_tables)
+        lead = state.shape[:-1]
+        steps = th.arange(lead.numel(), device=state.device).reshape(lead)
+        pre = self._pre_activation(state.reshape(-1, state.shape[-1]), steps, sigma, q)
         return self._energy(pre, alive)
 
     @th.no_grad()
@@ -516,7 +514,7 @@ class SurpriseMixer(nn.Module):
         """
         The energy at steps ``0..T-1`` with ``q`` and at steps ``1..T`` with ``q_next``, as two
         :meth:`forward` calls would give, without autograd (no reading differentiates V_surp):
-        each step's state and sigma shares are computed once, and the two energies in one pass.
+        each step's state share is computed once, and the two energies in one pass.
 
         :param state: [B, T+1, S] global states of whole episodes
         :param sigma: [B, T+1, N] observation stds
@@ -525,12 +523,14 @@ class SurpriseMixer(nn.Module):
         :param q_next: [B, T, N] Q-values at steps 1..T
         :return: the two energies, each [B, T]
         """
-        sigma_tables, q_tables = self._tables()
-        steps = self._step_inputs(state, sigma, sigma_tables)  # [B, T+1, N, H]
-        pre = scalar_relu_apply(th.stack([q, q_next]), q_tables)  # [2, B, T, N, H]
-        pre[0] += steps[:, :-1]
-        pre[1] += steps[:, 1:]
-        energy = self._energy(pre, th.stack([alive[:, :-1], alive[:, 1:]]))
+        b, t1, _ = sigma.shape
+        steps = th.arange(b * t1, device=state.device).reshape(b, t1)
+
+        def pair(x: th.Tensor) -> th.Tensor:  # [B, T+1, ...] -> [2, B, T, ...]: steps 0..T-1, then 1..T
+            return th.stack([x[:, :-1], x[:, 1:]])
+
+        pre = self._pre_activation(state.reshape(b * t1, -1), pair(steps), pair(sigma), th.stack([q, q_next]))
+        energy = self._energy(pre, pair(alive))
         return energy[0], energy[1]
 
 

@@ -272,10 +272,10 @@ def test_truncation_bootstraps_and_termination_does_not():
     assert term_batch.terminated.sum() == len(lengths)
 
 
-def test_scalar_branch_shortcut_matches_the_dense_layers_and_their_gradients():
+def test_scalar_branch_tables_match_the_dense_layers_and_their_gradients():
     from torch import nn
 
-    from sb3_emix.policies import scalar_relu_linear
+    from sb3_emix.policies import scalar_relu_tables
 
     th.manual_seed(0)
     layer, weight = nn.Linear(1, 64), th.randn(32, 64, requires_grad=True)
@@ -284,12 +284,39 @@ def test_scalar_branch_shortcut_matches_the_dense_layers_and_their_gradients():
         layer.bias[:2] = -1.0
     x = th.randn(5, 7, requires_grad=True)
     dense = th.nn.functional.linear(th.relu(layer(x.unsqueeze(-1))), weight)
-    fast = scalar_relu_linear(x, layer, weight)
+    # The tables' reading, as their docstring states it: x * A[k] + B[k], k = thresholds below x.
+    thresholds, table_a, table_b = scalar_relu_tables(layer, weight)
+    k = th.searchsorted(thresholds, x.detach())
+    fast = x.unsqueeze(-1) * table_a[k] + table_b[k]
     th.testing.assert_close(fast, dense, rtol=1e-5, atol=1e-5)
     inputs = [x, layer.weight, layer.bias, weight]
     for g, e in zip(th.autograd.grad(fast.square().sum(), inputs), th.autograd.grad(dense.square().sum(), inputs)):
         # Cumulative sums cancel in float32: allow a rounding error relative to the gradient's scale.
         th.testing.assert_close(g, e, rtol=1e-4, atol=1e-6 * e.abs().max().item())
+
+
+def test_surprise_mixer_matches_its_dense_layers_and_their_gradients():
+    # V_surp run densely from the paper's blocks (three branches, concatenated, main_net) against
+    # the fused first layer (state share, table rows gathered in one weighted sum).
+    th.manual_seed(3)
+    mixer = SurpriseMixer(state_dim=5, hidden_dim=32)
+    state, q, sigma = th.randn(4, 6, 5), th.randn(4, 6, 3), th.rand(4, 6, 3)
+    alive = th.ones(4, 6, 3, dtype=th.bool)
+    for x in (state, q, sigma):
+        x.requires_grad_(True)
+    v = [
+        mixer.main_net(
+            th.cat([mixer.state_net(state), mixer.q_net(q[..., n : n + 1]), mixer.surp_net(sigma[..., n : n + 1])], -1)
+        ).squeeze(-1)
+        for n in range(3)
+    ]
+    dense = th.logsumexp(th.stack(v, -1), -1)
+    fused = mixer(state, q, sigma, alive)
+    th.testing.assert_close(fused, dense, rtol=1e-5, atol=1e-5)
+    inputs = [state, q, sigma, *mixer.parameters()]
+    fused_grads = th.autograd.grad(fused.square().sum(), inputs)
+    for g, e in zip(fused_grads, th.autograd.grad(dense.square().sum(), inputs)):
+        th.testing.assert_close(g, e, rtol=1e-4, atol=1e-6 * max(e.abs().max().item(), 1.0))
 
 
 @pytest.mark.parametrize("snapshot", [False, True])
