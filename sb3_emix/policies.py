@@ -389,7 +389,7 @@ def scalar_relu_tables(layer: nn.Linear, weight: th.Tensor) -> tuple[th.Tensor, 
 
     def table(unit: th.Tensor) -> th.Tensor:
         # Summed along the last dimension, as the weight is stored (a cumsum along it is about
-        # four times faster than along rows), then transposed once for scalar_relu_apply's row lookups.
+        # four times faster than along rows), then transposed once for the row lookups of SurpriseMixer._pre_activation.
         prefix = th.cumsum(unit.index_select(1, order) * steps, 1)
         return ((unit * always).sum(1, keepdim=True) + th.cat([zero, prefix], 1)).t().contiguous()
 

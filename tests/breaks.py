@@ -56,6 +56,11 @@ BREAKS = [
     ("surprise mixer handed to the optimizer", POLICIES,
      [("for module in (self.agent, self.mixer) for p", "for module in (self.agent, self.mixer, self.surprise_mixer)"
        " if module is not None for p")]),
+    # The surprise mixer's fused first layer.
+    ("surprise mixer: sigma weighting the intercept row", POLICIES,
+     [("th.stack([one, sigma, one, q, one], -1)", "th.stack([one, one, sigma, q, one], -1)")]),
+    ("surprise mixer: the q rows off by one", POLICIES,
+     [("rows += [q_rows, q_rows + len(q_tables[0])]", "rows += [q_rows + 1, q_rows + 1 + len(q_tables[0])]")]),
     # Outside the loss.
     ("target agent copy in update_targets a no-op", POLICIES,
      [("        self.agent_target.load_state_dict(self.agent.state_dict())\n        self.mixer_targets.copy_head_from(",
