@@ -65,7 +65,8 @@ def main() -> None:
     for name, value in medians.items():
         print(f"{name}: {value:.2f} ms")
     product = medians["the GRU's 26 step products, forward only"] / 26
-    print(f"one step product [96, 64] x [64, 192]: {1000 * product:.0f} us, {2 * 96 * 64 * 192 / product / 1e6:.0f} GFLOP/s")
+    gflops = 2 * 96 * 64 * 192 / product / 1e6
+    print(f"one step product [96, 64] x [64, 192]: {1000 * product:.0f} us, {gflops:.0f} GFLOP/s")
     share = medians["GRU: online forward + backward, target forward"] / medians["QMIX gradient step"]
     print(f"the GRU's share of QMIX's step: {share:.0%}")
 
