@@ -7,7 +7,8 @@ turns in one process.
 The "before" model's surprise mixer gets a699f9c's ``energy_pair`` (copied below) as an instance
 method; everything else is today's code, so the difference is the first layer alone. One step of
 each model per round, the order rotating (``throughput.learner_times``' protocol). Prints the
-medians and the paired median ratios with bootstrap 95% intervals.
+largest difference between the two layers' energies on one sampled batch, then the medians and
+the paired median ratios with bootstrap 95% intervals.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # benchmarks/
 from throughput import fill_buffer, model_for, paired_ratio  # noqa: E402
+
+from sb3_emix.loss import agent_q_values, observation_std  # noqa: E402
 
 
 def apply_tables(x: th.Tensor, tables: Any) -> th.Tensor:
@@ -71,6 +74,17 @@ def main() -> None:
         fill_buffer(model, 200)
     mixer = models["EMIX, layer before"].policy.surprise_mixer
     mixer.energy_pair = types.MethodType(energy_pair_before, mixer)
+    now = models["EMIX, layer now"]
+    batch = now.replay_buffer.sample(now.batch_size)
+    with th.no_grad():
+        _, q, q_next = agent_q_values(now.policy, batch)
+    inputs = (batch.state, observation_std(batch.obs), batch.alive, q, q_next)
+    before = th.stack(energy_pair_before(now.policy.surprise_mixer, *inputs))
+    after = th.stack(now.policy.surprise_mixer.energy_pair(*inputs))
+    print(
+        f"{args.task} energies, largest |now - before| {(after - before).abs().max().item():.2g} "
+        f"(largest |E| {before.abs().max().item():.2g}, one batch of {now.batch_size} episodes)"
+    )
     for model in models.values():
         for _ in range(3):
             model.train(1, model.batch_size)
