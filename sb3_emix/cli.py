@@ -746,13 +746,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _import_from_working_directory() -> None:
     """
-    Put the working directory first on the import path, as ``python -m`` does, so that
-    ``--env mymodule:make_env`` finds ``./mymodule.py``: the ``sb3-emix`` script puts its own
-    ``bin`` folder there instead.
+    Put the working directory on the import path, so that ``--env mymodule:make_env`` finds
+    ``./mymodule.py`` (the ``sb3-emix`` script puts its own ``bin`` folder there instead of it).
+    Last, not first as ``python -m`` does: the learner process of ``overlap_learning`` inherits
+    the path, and a folder holding another checkout of ``sb3_emix`` (or a module named like one
+    of its dependencies) must not replace the installed code there.
     """
     cwd = os.getcwd()
     if not {"", ".", cwd} & set(sys.path):
-        sys.path.insert(0, cwd)
+        sys.path.append(cwd)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -169,7 +169,7 @@ def test_the_climbing_example_in_help_says_why_qmix_misses_the_optimum():
     assert "monotonic" in example.lower() and "11" in example
 
 
-def test_env_module_in_the_working_directory_imports_as_with_python_m(tmp_path, monkeypatch):
+def test_an_env_module_in_the_working_directory_is_found(tmp_path, monkeypatch):
     # The sb3-emix script puts its own bin folder first on sys.path, not the working directory.
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", ".", str(tmp_path))])
@@ -179,6 +179,18 @@ def test_env_module_in_the_working_directory_imports_as_with_python_m(tmp_path, 
     assert main(argv) == 0
     assert (tmp_path / "run" / "summary.json").is_file()
     sys.modules.pop("my_cwd_env", None)
+
+
+def test_an_sb3_emix_folder_in_the_working_directory_does_not_reach_the_learner_process(tmp_path, monkeypatch):
+    # The learner process is spawned with the parent's import path: the working directory on it
+    # must not put a checkout of sb3_emix found there before the one that is running.
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", ".", str(tmp_path))])
+    (tmp_path / "sb3_emix").mkdir()
+    (tmp_path / "sb3_emix" / "__init__.py").write_text('raise ImportError("the working directory\'s sb3_emix")\n')
+    argv = ["train", "--env", "toy_env:ToyEnv", "--timesteps", "60", "--eval-episodes", "1", "--output", "run"]
+    assert main([*argv, "--overlap-learning", "--learning-starts", "2", "--batch-size", "2"]) == 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["overlap_learning"] is True
 
 
 def test_the_main_job_logs_10_to_20_tables():

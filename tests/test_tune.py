@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -33,6 +34,7 @@ from sb3_emix.tune import (
     trial_model_kwargs,
 )
 from sb3_emix.tune.space import EMIX_DEFAULTS
+from sb3_emix.tune.study import retry_dead_trials
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
@@ -158,6 +160,50 @@ def test_a_worker_killed_and_restarted_at_once_leaves_the_study_complete_without
     retried = optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number
     assert [t.params for t in complete if retried(t) == victim_trial.number] == [victim_trial.params]
     assert f"the best of {n_trials} complete" in (tmp_path / "restarted" / "best_preset.json").read_text()
+
+
+def short_study_with_a_failed_trial(tmp_path: Path) -> tuple[str, optuna.Study]:
+    """A study of two trials with one complete and one failed (the dead worker's), nothing running."""
+    tmp_path.mkdir(exist_ok=True)
+    url = f"sqlite:///{tmp_path / 'short.db'}"
+    study = optuna.create_study(storage=open_storage(url, heartbeat_interval=1), study_name="short")
+    distribution = optuna.distributions.FloatDistribution(0.0, 1.0)
+    for state, value in ((TrialState.COMPLETE, 1.0), (TrialState.FAIL, None)):
+        trial = optuna.trial.create_trial(
+            state=state, value=value, params={"x": 0.5}, distributions={"x": distribution}
+        )
+        study.add_trial(trial)
+    return url, study
+
+
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+def test_a_retry_queued_while_nothing_runs_keeps_the_worker_for_it(tmp_path):
+    # Another worker has failed the dead trial and queued its retry, and has not started it:
+    # nothing runs, but the study is not over, so this worker must not write its reports yet.
+    _, study = short_study_with_a_failed_trial(tmp_path)
+    study.enqueue_trial({"x": 0.5})
+    assert retry_dead_trials(study, n_trials=2, heartbeat_interval=1)
+    # A worker of a study with its trials finished, or with none running nor queued, goes.
+    assert not retry_dead_trials(study, n_trials=1, heartbeat_interval=1)
+
+
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+def test_a_retry_queued_just_after_the_dead_trial_failed_keeps_the_worker_for_it(tmp_path):
+    # Optuna fails a stale trial, then queues its retry: a worker that looks in between sees
+    # nothing running nor waiting, and must look again before leaving.
+    url, study = short_study_with_a_failed_trial(tmp_path)
+    other_worker = optuna.load_study(study_name="short", storage=open_storage(url, heartbeat_interval=1))
+    queue_later = threading.Timer(0.2, other_worker.enqueue_trial, args=({"x": 0.5},))
+    queue_later.start()
+    try:
+        assert retry_dead_trials(study, n_trials=2, heartbeat_interval=1)
+    finally:
+        queue_later.join()
+    # With nothing queued, it leaves after that second look, not at the grace period's end.
+    _, study = short_study_with_a_failed_trial(tmp_path / "alone")
+    start = time.monotonic()
+    assert not retry_dead_trials(study, n_trials=2, heartbeat_interval=30)
+    assert time.monotonic() - start < 30
 
 
 def test_a_resumed_study_continues_its_trial_count(tmp_path):

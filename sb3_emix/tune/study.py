@@ -181,10 +181,11 @@ class _StopAtNTrials:
 
 def retry_dead_trials(study: optuna.Study, n_trials: int, heartbeat_interval: int) -> bool:
     """
-    While the study is short of ``n_trials`` finished trials because some are still running,
-    wait until each of those either goes stale (its worker died: it is failed, and the storage
-    queues a retry with the same parameters) or shows a live worker (still running after a whole
-    grace period without going stale: its worker beats, and finishes it).
+    While the study is short of ``n_trials`` finished trials, wait until a retry is queued (a
+    trial went stale: its worker died, it is failed and the storage queues a copy with the same
+    parameters) or no trial can give one: none running, or each running trial shows a live
+    worker (still running after a whole grace period without going stale: its worker beats, and
+    finishes it).
 
     :param study: the study
     :param n_trials: trials the study should have
@@ -192,17 +193,28 @@ def retry_dead_trials(study: optuna.Study, n_trials: int, heartbeat_interval: in
     :return: whether a retry is queued for this worker (or another) to run
     """
     deadline = time.monotonic() + 3 * heartbeat_interval + 1
+    quiet = False
     while True:
-        done = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
-        running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
-        if done >= n_trials or not running:
-            return False
         with quiet_experimental():
             optuna.storages.fail_stale_trials(study)
-        if study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-            return True
-        if time.monotonic() > deadline:
+        # One read, so that a trial moving on between two reads is not missed by both. A retry
+        # queued by another worker counts even with nothing running: that worker has failed the
+        # stale trial, and queues its copy just after (a moment with neither) or is about to run it.
+        states = [t.state for t in study.get_trials(deepcopy=False)]
+        if states.count(TrialState.COMPLETE) + states.count(TrialState.PRUNED) >= n_trials:
             return False
+        if TrialState.WAITING in states:
+            return True
+        if TrialState.RUNNING not in states:
+            # Between a stale trial's failure and its retry's queueing nothing runs or waits:
+            # only a second look a poll later tells that moment from a study with nothing left.
+            if quiet:
+                return False
+            quiet = True
+        elif time.monotonic() > deadline:
+            return False
+        else:
+            quiet = False
         time.sleep(min(1.0, heartbeat_interval / 2))
 
 
