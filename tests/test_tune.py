@@ -425,6 +425,70 @@ def test_open_storage_retries_the_table_creation_race_of_workers_started_togethe
     assert open_storage(url).get_all_studies() == []
 
 
+POP_QUEUED = """
+import json, sys, warnings
+import optuna
+from sb3_emix.tune import open_storage
+warnings.simplefilter("ignore")
+optuna.logging.set_verbosity(optuna.logging.ERROR)
+study = optuna.load_study(study_name="queue", storage=open_storage(sys.argv[1]))
+print(flush=True)
+sys.stdin.readline()
+popped, errors = [], []
+while True:
+    try:
+        trial = study.ask()
+        if "k" not in trial.user_attrs:  # the queue is empty: a new trial
+            study.tell(trial, state=optuna.trial.TrialState.FAIL)
+            break
+        popped.append(trial.user_attrs["k"])
+        study.tell(trial, 1.0)
+    except Exception as error:  # a trial another worker has finished
+        errors.append(repr(error))
+print(json.dumps([popped, errors]))
+"""
+
+
+def test_workers_taking_queued_trials_at_once_never_take_the_same_one(tmp_path):
+    # Optuna reads that a queued trial waits, then marks it running; SQLite has no row lock, so
+    # without a write lock from the start two workers took one trial and the second failed on
+    # telling it (CI: "Cannot tell a COMPLETE trial"; 2-6 double takes of 30 in each of 3 runs).
+    url, n_queued = f"sqlite:///{tmp_path / 'queue.db'}", 30
+    study = optuna.create_study(storage=open_storage(url), study_name="queue")
+    for k in range(n_queued):
+        study.enqueue_trial({}, user_attrs={"k": k})
+    pipes = dict(stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    processes = [subprocess.Popen([sys.executable, "-c", POP_QUEUED, url], env=ENV, **pipes) for _ in range(4)]
+    for process in processes:
+        process.stdout.readline()  # imported and connected
+    for process in processes:
+        process.stdin.write("go\n")
+        process.stdin.flush()
+    results = [json.loads(process.communicate(timeout=300)[0]) for process in processes]
+    assert [errors for _, errors in results] == [[]] * 4
+    assert sorted(k for popped, _ in results for k in popped) == list(range(n_queued))
+
+
+def test_a_sqlite_storage_transaction_holds_the_write_lock_from_its_start(tmp_path):
+    # What makes the test above pass on any schedule: a transaction that has only read already
+    # keeps every other connection from writing.
+    import sqlite3
+
+    path = tmp_path / "lock.db"
+    storage = open_storage(f"sqlite:///{path}")
+    with storage.engine.connect() as connection:
+        connection.exec_driver_sql("SELECT count(*) FROM trials")
+        other = sqlite3.connect(path, timeout=0)
+        with pytest.raises(sqlite3.OperationalError, match="locked"):
+            other.execute("BEGIN IMMEDIATE")
+        other.close()
+    # Once it ends, others write again.
+    other = sqlite3.connect(path, timeout=0)
+    other.execute("BEGIN IMMEDIATE")
+    other.rollback()
+    other.close()
+
+
 # The shared grid of benchmarks/learning.py (--storage).
 
 GRID = [

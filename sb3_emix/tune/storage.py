@@ -9,6 +9,8 @@ from collections.abc import Iterator
 from typing import Any
 
 import optuna
+import sqlalchemy.engine
+import sqlalchemy.event
 import sqlalchemy.exc
 
 from sb3_emix.tune.space import TuneError
@@ -43,6 +45,43 @@ def shown_url(url: str) -> str:
         return url
 
 
+def _begin_immediate(engine: sqlalchemy.engine.Engine) -> None:
+    """
+    Make every transaction on a SQLite ``engine`` take the database's write lock as it begins.
+
+    Optuna hands a queued trial to one worker by reading that it waits and then marking it
+    running, in one transaction that locks the row (``SELECT ... FOR UPDATE``). SQLite has no row
+    locks, and its Python driver begins a transaction only at the first write, so two workers
+    could both read "waiting" and both run the trial (seen in CI: the second worker's result then
+    met a finished trial and the worker failed). ``BEGIN IMMEDIATE`` makes each transaction wait
+    for the one before it, reads included. The driver must not begin transactions of its own
+    (``isolation_level=None`` in the connection arguments).
+
+    :param engine: an engine on a SQLite database whose connections have ``isolation_level=None``
+    """
+
+    def begin(connection: sqlalchemy.engine.Connection) -> None:
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
+
+    if not sqlalchemy.event.contains(engine, "begin", begin):
+        sqlalchemy.event.listen(engine, "begin", begin)
+
+
+class _SQLiteStorage(optuna.storages.RDBStorage):
+    """An :class:`optuna.storages.RDBStorage` on SQLite whose transactions begin with the write lock."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        """:param args: as :class:`optuna.storages.RDBStorage`'s
+        :param kwargs: as :class:`optuna.storages.RDBStorage`'s"""
+        super().__init__(*args, **kwargs)
+        _begin_immediate(self.engine)
+
+    def __setstate__(self, state: dict[Any, Any]) -> None:
+        """:param state: as :class:`optuna.storages.RDBStorage`'s (an unpickled copy makes its engine anew)"""
+        super().__setstate__(state)
+        _begin_immediate(self.engine)
+
+
 def open_storage(url: str, heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL) -> optuna.storages.RDBStorage:
     """
     An Optuna RDB storage with heartbeats: a trial whose worker stops beating for two intervals
@@ -55,8 +94,9 @@ def open_storage(url: str, heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL)
     """
     engine_kwargs: dict[str, Any] = {}
     if url.startswith("sqlite"):
-        # Several worker processes on one file: wait for its lock rather than fail at once.
-        engine_kwargs["connect_args"] = {"timeout": 60}
+        # Several worker processes on one file: wait for its lock rather than fail at once; the
+        # transactions are begun by _begin_immediate, not by the driver.
+        engine_kwargs["connect_args"] = {"timeout": 60, "isolation_level": None}
     elif url.startswith("postgresql"):
         # An unreachable server fails in seconds, and connections a network dropped are replaced.
         engine_kwargs.update(connect_args={"connect_timeout": 10}, pool_pre_ping=True)
@@ -64,7 +104,8 @@ def open_storage(url: str, heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL)
         for attempt in range(CREATE_ATTEMPTS):
             try:
                 with quiet_experimental():
-                    return optuna.storages.RDBStorage(
+                    storage_class = _SQLiteStorage if url.startswith("sqlite") else optuna.storages.RDBStorage
+                    return storage_class(
                         url,
                         engine_kwargs=engine_kwargs,
                         heartbeat_interval=heartbeat_interval,
