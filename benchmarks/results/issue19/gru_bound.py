@@ -20,6 +20,28 @@ from collections.abc import Callable
 import torch as th
 
 
+def median_ms_in_turns(parts: dict[str, Callable[[], object]], rounds: int = 60) -> dict[str, float]:
+    """
+    Time each part once a round, the order rotating from round to round (after 10 warm-up calls
+    each), so that the machine's drift falls alike on all of them.
+
+    :param parts: name -> the call to time
+    :param rounds: rounds
+    :return: name -> median milliseconds
+    """
+    for part in parts.values():
+        for _ in range(10):
+            part()
+    times: dict[str, list[float]] = {name: [] for name in parts}
+    names = list(parts)
+    for round_ in range(rounds):
+        for name in names[round_ % len(names) :] + names[: round_ % len(names)]:
+            start = time.perf_counter()
+            parts[name]()
+            times[name].append(time.perf_counter() - start)
+    return {name: 1000 * statistics.median(values) for name, values in times.items()}
+
+
 def main() -> None:
     """Print every figure."""
     th.set_num_threads(1)
@@ -51,17 +73,7 @@ def main() -> None:
         "GRU: online forward + backward, target forward": online_and_target,
         "the GRU's 26 step products, forward only": step_product,
     }
-    for part in parts.values():
-        for _ in range(10):
-            part()
-    times: dict[str, list[float]] = {name: [] for name in parts}
-    names = list(parts)
-    for round_ in range(60):
-        for name in names[round_ % len(names) :] + names[: round_ % len(names)]:
-            start = time.perf_counter()
-            parts[name]()
-            times[name].append(time.perf_counter() - start)
-    medians = {name: 1000 * statistics.median(values) for name, values in times.items()}
+    medians = median_ms_in_turns(parts)
     for name, value in medians.items():
         print(f"{name}: {value:.2f} ms")
     product = medians["the GRU's 26 step products, forward only"] / 26

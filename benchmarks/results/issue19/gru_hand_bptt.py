@@ -15,11 +15,10 @@ the bound.
 
 from __future__ import annotations
 
-import statistics
-import time
 from collections.abc import Callable
 
 import torch as th
+from gru_bound import median_ms_in_turns  # this folder: the script's own
 
 
 class GRUSequence(th.autograd.Function):
@@ -132,18 +131,8 @@ def main() -> None:
         "nn.GRU: forward without autograd": aten_forward,
         "by hand: forward without autograd": by_hand_forward,
     }
-    for part in parts.values():
-        for _ in range(10):
-            part()
-    times: dict[str, list[float]] = {name: [] for name in parts}
-    names = list(parts)
-    for round_ in range(60):
-        for name in names[round_ % len(names) :] + names[: round_ % len(names)]:
-            start = time.perf_counter()
-            parts[name]()
-            times[name].append(time.perf_counter() - start)
-    for name, values in times.items():
-        print(f"{name}: median {1e3 * statistics.median(values):.2f} ms")
+    for name, value in median_ms_in_turns(parts).items():
+        print(f"{name}: median {value:.2f} ms")
 
 
 if __name__ == "__main__":
