@@ -469,13 +469,18 @@ def test_workers_taking_queued_trials_at_once_never_take_the_same_one(tmp_path):
     assert sorted(k for popped, _ in results for k in popped) == list(range(n_queued))
 
 
-def test_a_sqlite_storage_transaction_holds_the_write_lock_from_its_start(tmp_path):
+@pytest.mark.parametrize("copy", [False, True], ids=["as opened", "unpickled"])
+def test_a_sqlite_storage_transaction_holds_the_write_lock_from_its_start(tmp_path, copy):
     # What makes the test above pass on any schedule: a transaction that has only read already
-    # keeps every other connection from writing.
+    # keeps every other connection from writing. An unpickled storage (Optuna makes its engine
+    # anew) too.
+    import pickle
     import sqlite3
 
     path = tmp_path / "lock.db"
     storage = open_storage(f"sqlite:///{path}")
+    if copy:
+        storage = pickle.loads(pickle.dumps(storage))
     with storage.engine.connect() as connection:
         connection.exec_driver_sql("SELECT count(*) FROM trials")
         other = sqlite3.connect(path, timeout=0)

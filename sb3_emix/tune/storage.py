@@ -45,41 +45,44 @@ def shown_url(url: str) -> str:
         return url
 
 
-def _begin_immediate(engine: sqlalchemy.engine.Engine) -> None:
+def _begin_with_write_lock(connection: sqlalchemy.engine.Connection) -> None:
     """
-    Make every transaction on a SQLite ``engine`` take the database's write lock as it begins.
+    Begin a transaction on SQLite holding the database's write lock (``BEGIN IMMEDIATE``), so
+    that it waits for the one before it, reads included.
 
     Optuna hands a queued trial to one worker by reading that it waits and then marking it
     running, in one transaction that locks the row (``SELECT ... FOR UPDATE``). SQLite has no row
-    locks, and its Python driver begins a transaction only at the first write, so two workers
-    could both read "waiting" and both run the trial (seen in CI: the second worker's result then
-    met a finished trial and the worker failed). ``BEGIN IMMEDIATE`` makes each transaction wait
-    for the one before it, reads included. The driver must not begin transactions of its own
-    (``isolation_level=None`` in the connection arguments).
+    locks, and its Python driver begins a transaction only at the first write, so without this two
+    workers could both read "waiting" and both run the trial; the second then fails on telling a
+    finished trial. The driver must begin no transaction of its own (``isolation_level=None`` in
+    the connection arguments).
 
-    :param engine: an engine on a SQLite database whose connections have ``isolation_level=None``
+    :param connection: the connection whose transaction begins
     """
-
-    def begin(connection: sqlalchemy.engine.Connection) -> None:
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
-
-    if not sqlalchemy.event.contains(engine, "begin", begin):
-        sqlalchemy.event.listen(engine, "begin", begin)
+    connection.exec_driver_sql("BEGIN IMMEDIATE")
 
 
 class _SQLiteStorage(optuna.storages.RDBStorage):
-    """An :class:`optuna.storages.RDBStorage` on SQLite whose transactions begin with the write lock."""
+    """
+    An :class:`optuna.storages.RDBStorage` on SQLite whose transactions begin with the write lock
+    (:func:`_begin_with_write_lock`).
+
+    :param args: as :class:`optuna.storages.RDBStorage`'s
+    :param kwargs: as :class:`optuna.storages.RDBStorage`'s
+    """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
-        """:param args: as :class:`optuna.storages.RDBStorage`'s
-        :param kwargs: as :class:`optuna.storages.RDBStorage`'s"""
         super().__init__(*args, **kwargs)
-        _begin_immediate(self.engine)
+        sqlalchemy.event.listen(self.engine, "begin", _begin_with_write_lock)
 
     def __setstate__(self, state: dict[Any, Any]) -> None:
-        """:param state: as :class:`optuna.storages.RDBStorage`'s (an unpickled copy makes its engine anew)"""
+        """
+        Unpickle, as :class:`optuna.storages.RDBStorage` does, which makes its engine anew.
+
+        :param state: the pickled attributes
+        """
         super().__setstate__(state)
-        _begin_immediate(self.engine)
+        sqlalchemy.event.listen(self.engine, "begin", _begin_with_write_lock)
 
 
 def open_storage(url: str, heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL) -> optuna.storages.RDBStorage:
@@ -95,7 +98,7 @@ def open_storage(url: str, heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL)
     engine_kwargs: dict[str, Any] = {}
     if url.startswith("sqlite"):
         # Several worker processes on one file: wait for its lock rather than fail at once; the
-        # transactions are begun by _begin_immediate, not by the driver.
+        # transactions are begun by _begin_with_write_lock, not by the driver.
         engine_kwargs["connect_args"] = {"timeout": 60, "isolation_level": None}
     elif url.startswith("postgresql"):
         # An unreachable server fails in seconds, and connections a network dropped are replaced.
