@@ -183,7 +183,7 @@ def test_a_retry_queued_while_nothing_runs_keeps_the_worker_for_it(tmp_path):
     _, study = short_study_with_a_failed_trial(tmp_path)
     study.enqueue_trial({"x": 0.5})
     assert retry_dead_trials(study, n_trials=2, heartbeat_interval=1)
-    # A worker of a study with its trials finished, or with none running nor queued, goes.
+    # A worker of a study with its trials finished goes, queued retry or not.
     assert not retry_dead_trials(study, n_trials=1, heartbeat_interval=1)
 
 

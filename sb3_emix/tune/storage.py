@@ -96,7 +96,8 @@ def open_storage(url: str, heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL)
     :return: the storage
     """
     engine_kwargs: dict[str, Any] = {}
-    if url.startswith("sqlite"):
+    on_sqlite = url.startswith("sqlite")
+    if on_sqlite:
         # Several worker processes on one file: wait for its lock rather than fail at once; the
         # transactions are begun by _begin_with_write_lock, not by the driver.
         engine_kwargs["connect_args"] = {"timeout": 60, "isolation_level": None}
@@ -107,8 +108,7 @@ def open_storage(url: str, heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL)
         for attempt in range(CREATE_ATTEMPTS):
             try:
                 with quiet_experimental():
-                    storage_class = _SQLiteStorage if url.startswith("sqlite") else optuna.storages.RDBStorage
-                    return storage_class(
+                    return (_SQLiteStorage if on_sqlite else optuna.storages.RDBStorage)(
                         url,
                         engine_kwargs=engine_kwargs,
                         heartbeat_interval=heartbeat_interval,
