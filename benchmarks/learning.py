@@ -107,6 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-every", type=int, help="joint env steps between greedy evaluations (default: a task's budget / 20)"
     )
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per greedy evaluation")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        help="joint env steps between checkpoints a killed run resumes from exactly (a multiple of "
+        "--eval-every; 0: none)",
+    )
     parser.add_argument("--out", default=DEFAULT_OUT, help="output folder")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel, one process each")
     parser.add_argument("--resume", action="store_true", help="skip runs whose CSV is complete")
@@ -146,6 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     unknown = [t for t in args.tasks if t not in PRESETS]
     if unknown:
         parser.error(f"unknown tasks {unknown}; presets: {', '.join(PRESETS)}")
+    if args.checkpoint_every < 0:
+        parser.error(f"--checkpoint-every must be 0 or more, got {args.checkpoint_every}")
     for name in ("eval_every", "eval_episodes", "jobs", "heartbeat_interval"):
         value = getattr(args, name)
         if value is not None and value < 1:
@@ -160,20 +169,24 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     failures: list[tuple[RunSpec, str]] = []
     # Within a task, seed by seed: an interrupted benchmark has every method on its first seeds.
-    specs = [
-        RunSpec(
-            task,
-            method,
-            seed,
-            budgets[task],
-            args.eval_every or max(1, budgets[task] // 20),
-            args.eval_episodes,
-            str(out_dir),
-        )
-        for task in args.tasks
-        for seed in args.seeds
-        for method in args.methods
-    ]
+    try:
+        specs = [
+            RunSpec(
+                task,
+                method,
+                seed,
+                budgets[task],
+                args.eval_every or max(1, budgets[task] // 20),
+                args.eval_episodes,
+                str(out_dir),
+                args.checkpoint_every,
+            )
+            for task in args.tasks
+            for seed in args.seeds
+            for method in args.methods
+        ]
+    except ValueError as error:
+        parser.error(str(error))
     command = shlex.join(["python", *sys.argv]) if argv is None else shlex.join(argv)
     if args.storage:
         return _main_with_storage(args, specs, command, out_dir)

@@ -6,8 +6,10 @@ The column meanings are in ``learning.py``'s docstring; ``learning.py`` is the c
 from __future__ import annotations
 
 import csv
+import json
 import math
 import multiprocessing
+import shutil
 import signal
 import sys
 import time
@@ -21,11 +23,12 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_emix import EMIX, make_team_vec_env
+from sb3_emix import EMIX
+from sb3_emix.evaluation import evaluate_team
 from sb3_emix.policies import SURPRISE_UPDATES
-from sb3_emix.presets import METHODS, get_preset, make_env
+from sb3_emix.presets import METHODS, build_team_env, get_preset
+from sb3_emix.utils import atomic_save
 
 DEFAULT_TASKS = ("simple_spread", "lbf-8x8-2p-2f-coop", "rware-tiny-2ag")
 DEFAULT_OUT = "benchmarks/results/learning"
@@ -36,6 +39,7 @@ CSV_FIELDS = (
     "timesteps",
     "eval_return_mean",
     "eval_return_std",
+    "eval_win_rate",
     "energy_ratio",
     "surprise_to_reward",
     "wall_time_s",
@@ -67,6 +71,8 @@ class RunSpec:
     :param eval_every: joint env steps between greedy evaluations
     :param eval_episodes: episodes per greedy evaluation
     :param out_dir: the benchmark's output folder
+    :param checkpoint_every: joint env steps between checkpoints (model, replay buffer, rows so
+        far) from which a killed run resumes exactly; 0 for none. A multiple of ``eval_every``.
     """
 
     task: str
@@ -76,11 +82,23 @@ class RunSpec:
     eval_every: int
     eval_episodes: int
     out_dir: str
+    checkpoint_every: int = 0
+
+    def __post_init__(self) -> None:
+        if self.checkpoint_every and self.checkpoint_every % self.eval_every:
+            raise ValueError(
+                f"checkpoint_every ({self.checkpoint_every}) must be a multiple of eval_every ({self.eval_every})"
+            )
 
     @property
     def csv_path(self) -> Path:
         """The run's CSV once it is complete."""
         return run_csv_path(Path(self.out_dir), self.task, self.method, self.seed)
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        """The folder of the run's latest checkpoint, removed when the run is complete."""
+        return Path(self.out_dir) / "checkpoints" / self.task / f"{self.method}_seed{self.seed}"
 
     @property
     def label(self) -> str:
@@ -121,10 +139,11 @@ class LearningCurveCallback(BaseCallback):
     :param eval_every: joint env steps between evaluations
     :param n_eval_episodes: episodes per evaluation
     :param eval_seed: seed of the evaluation env before every evaluation
-    :param total_timesteps: the budget: training stops exactly there (episodes end at
+    :param total_timesteps: where to stop: training stops exactly there (episodes end at
         different times, and an exact budget keeps every seed's curve on the same grid)
     :param on_row: called after every evaluation with ``timesteps``, ``eval_return_mean``,
-        ``eval_return_std`` and the :data:`DIAGNOSTICS` (NaN when no gradient step recorded one)
+        ``eval_return_std``, ``eval_win_rate`` (NaN without wins) and the :data:`DIAGNOSTICS`
+        (NaN when no gradient step recorded one)
     """
 
     def __init__(
@@ -159,24 +178,31 @@ class LearningCurveCallback(BaseCallback):
                     values.append(float(value))
         self._seen_updates = n_updates
 
+    def _schedule_next(self) -> None:
+        self._next_eval = (self.num_timesteps // self.eval_every + 1) * self.eval_every
+
     def _evaluate(self) -> None:
         self._read_energy()
-        self.eval_env.seed(self.eval_seed)
-        mean, std = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True)
+        result = evaluate_team(self.model, self.eval_env, self.n_eval_episodes, self.eval_seed)
         diagnostics = {key: float(np.mean(values)) if values else math.nan for key, values in self._diagnostics.items()}
         self._diagnostics = {key: [] for key in DIAGNOSTICS}
         self.on_row(
             {
                 "timesteps": self.num_timesteps,
-                "eval_return_mean": float(mean),
-                "eval_return_std": float(std),
+                "eval_return_mean": result.return_mean,
+                "eval_return_std": result.return_std,
+                "eval_win_rate": math.nan if result.win_rate is None else result.win_rate,
                 **diagnostics,
             }
         )
-        self._next_eval = (self.num_timesteps // self.eval_every + 1) * self.eval_every
+        self._schedule_next()
 
     def _on_training_start(self) -> None:
-        self._evaluate()  # the untrained policy, at step 0
+        if self.num_timesteps == 0:
+            self._evaluate()  # the untrained policy, at step 0
+        else:
+            self._seen_updates = self.model._n_updates  # a resumed segment: nothing new yet
+            self._schedule_next()
 
     def _on_rollout_start(self) -> None:
         # A rollout starts right after the previous train(): the place to read its energy.
@@ -201,9 +227,36 @@ def format_cell(value: Any) -> Any:
     return value
 
 
+def _save_checkpoint(model: EMIX, spec: RunSpec, rows: list[dict[str, Any]], wall_time: float) -> None:
+    """
+    Model and replay buffer into a folder of their own, then ``state.json`` naming it with the
+    rows so far, then the older folders go: a kill at any point leaves one whole checkpoint.
+    """
+    folder = spec.checkpoint_dir
+    step = folder / f"step{model.num_timesteps}"
+    step.mkdir(parents=True, exist_ok=True)
+    model.save(step / "model.zip")
+    model.save_replay_buffer(step / "replay_buffer.pkl")
+    state = {"checkpoint": step.name, "timesteps": model.num_timesteps, "wall_time_s": wall_time, "rows": rows}
+    atomic_save(folder / "state.json", lambda file: file.write(json.dumps(state).encode()), "json")
+    for old in folder.glob("step*"):
+        if old != step:
+            shutil.rmtree(old)
+
+
+def _segment_ends(spec: RunSpec) -> list[int]:
+    if not spec.checkpoint_every:
+        return [spec.timesteps]
+    return [*range(spec.checkpoint_every, spec.timesteps, spec.checkpoint_every), spec.timesteps]
+
+
 def run_one(spec: RunSpec) -> dict[str, Any]:
     """
     Train one method on one task and write its learning curve CSV (the worker of :func:`run_all`).
+
+    With ``spec.checkpoint_every`` the run goes in segments of that many steps, each starting
+    from freshly reset envs seeded from the seed and the segment; after each it saves a
+    checkpoint, and a run that finds one resumes from it. Both ways compute the same.
 
     :param spec: the run
     :return: the final row of the run's CSV
@@ -212,41 +265,62 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     th.set_num_threads(1)
 
     start = time.perf_counter()
-    team_kwargs = get_preset(spec.task)["team_kwargs"]
-    env = make_team_vec_env(make_env(spec.task), **team_kwargs)
-    model = EMIX("MlpPolicy", env, seed=spec.seed, device="cpu", verbose=0, **model_kwargs_for(spec.task, spec.method))
-    eval_env = make_team_vec_env(make_env(spec.task), **team_kwargs)
-
-    final_path = spec.csv_path
-    final_path.parent.mkdir(parents=True, exist_ok=True)
-    part_path = final_path.with_suffix(".csv.part")
+    env = build_team_env(spec.task)
+    eval_env = build_team_env(spec.task)
+    state_path = spec.checkpoint_dir / "state.json"
     rows: list[dict[str, Any]] = []
-    with part_path.open("w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=CSV_FIELDS)
-        writer.writeheader()
+    elapsed = 0.0
+    if spec.checkpoint_every and state_path.exists():
+        state = json.loads(state_path.read_text())
+        saved = spec.checkpoint_dir / state["checkpoint"]
+        model = EMIX.load(saved / "model.zip", env=env, device="cpu")
+        model.load_replay_buffer(saved / "replay_buffer.pkl")
+        rows, elapsed = state["rows"], state["wall_time_s"]
+        print(f"  {spec.label}: resumed at {model.num_timesteps:,} steps", flush=True)
+    else:
+        model_kwargs = model_kwargs_for(spec.task, spec.method)
+        model = EMIX("MlpPolicy", env, seed=spec.seed, device="cpu", verbose=0, **model_kwargs)
 
-        def on_row(values: dict[str, Any]) -> None:
-            # wall time counts from before the model was built: setup is part of a run's cost.
-            values["wall_time_s"] = time.perf_counter() - start
-            row = {"task": spec.task, "method": spec.method, "seed": spec.seed, **values}
-            rows.append(row)
-            writer.writerow({k: format_cell(v) for k, v in row.items()})
-            file.flush()
-            print(
-                f"  {spec.label}: {row['timesteps']:>9,} steps  greedy return {row['eval_return_mean']:9.3f}  "
-                f"({row['wall_time_s']:.0f} s)",
-                flush=True,
-            )
-
-        callback = LearningCurveCallback(
-            eval_env, spec.eval_every, spec.eval_episodes, spec.seed + EVAL_SEED_OFFSET, spec.timesteps, on_row
+    def on_row(values: dict[str, Any]) -> None:
+        # wall time counts from before the model was built: setup is part of a run's cost.
+        values["wall_time_s"] = elapsed + time.perf_counter() - start
+        row = {"task": spec.task, "method": spec.method, "seed": spec.seed, **values}
+        rows.append(row)
+        win = row["eval_win_rate"]
+        print(
+            f"  {spec.label}: {row['timesteps']:>9,} steps  greedy return {row['eval_return_mean']:9.3f}"
+            + ("" if math.isnan(win) else f"  win rate {100 * win:5.1f}%")
+            + f"  ({row['wall_time_s']:.0f} s)",
+            flush=True,
         )
-        model.learn(spec.timesteps, callback=callback, log_interval=None)
+
+    for end in _segment_ends(spec):
+        if model.num_timesteps >= end:
+            continue
+        if spec.checkpoint_every:
+            # Each segment starts from reset envs, resumed or not, so that both compute the same.
+            model._last_obs, model._last_rnn_states = None, None
+            env.seed(int(np.random.SeedSequence([spec.seed, model.num_timesteps]).generate_state(1)[0]))
+        callback = LearningCurveCallback(
+            eval_env, spec.eval_every, spec.eval_episodes, spec.seed + EVAL_SEED_OFFSET, end, on_row
+        )
+        model.learn(end - model.num_timesteps, callback=callback, log_interval=None, reset_num_timesteps=False)
+        if spec.checkpoint_every and end < spec.timesteps:
+            _save_checkpoint(model, spec, rows, elapsed + time.perf_counter() - start)
     model.env.close()
     eval_env.close()
     if rows[-1]["timesteps"] != spec.timesteps:
         raise RuntimeError(f"{spec.label} stopped at {rows[-1]['timesteps']} steps, not {spec.timesteps}")
+    final_path = spec.csv_path
+    final_path.parent.mkdir(parents=True, exist_ok=True)
+    part_path = final_path.with_suffix(".csv.part")
+    with part_path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows({k: format_cell(v) for k, v in row.items()} for row in rows)
     part_path.replace(final_path)
+    if spec.checkpoint_dir.exists():
+        shutil.rmtree(spec.checkpoint_dir)
     return rows[-1]
 
 
@@ -268,7 +342,7 @@ def read_run_csv(path: Path) -> list[dict[str, Any]]:
                     "timesteps": int(row["timesteps"]),
                     **{
                         k: float(row[k]) if row.get(k) else math.nan
-                        for k in ("eval_return_mean", "eval_return_std", *DIAGNOSTICS, "wall_time_s")
+                        for k in ("eval_return_mean", "eval_return_std", "eval_win_rate", *DIAGNOSTICS, "wall_time_s")
                     },
                 }
             )

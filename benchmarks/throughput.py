@@ -2,6 +2,7 @@
 
     python benchmarks/throughput.py                 # about 10 minutes; writes benchmarks/results/throughput.json
     python benchmarks/throughput.py --quick         # a smoke run (under a minute); writes nothing unless --out
+    python benchmarks/throughput.py --smax          # SMAX 3m's table only (needs the smax extra; about 15 minutes)
 
 Every figure is the median over ``--repeats`` runs; ratios are computed from figures measured
 in the same invocation. Memory figures come from separate processes (peak RSS is per process).
@@ -33,13 +34,20 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
 import sb3_emix.loss
-from sb3_emix import EMIX, make_team_vec_env
+from sb3_emix import EMIX
 from sb3_emix.buffers import EpisodeAccumulator
-from sb3_emix.presets import METHODS, make_env
+from sb3_emix.presets import METHODS, SMAX_CADENCE, build_team_env
 
 TASKS = {"simple_spread": "simple_spread", "lbf": "lbf-8x8-2p-2f-coop"}
 # The committed figures (docs/benchmarks.md quotes them); only a full run replaces them.
 RESULTS = "benchmarks/results/throughput.json"
+SMAX_RESULTS = "benchmarks/results/throughput_smax.json"
+# SMAX's table: env copies, and the two cadences (the paper's: one gradient step per episode).
+SMAX_N_ENVS = (1, 8, 16, 64)
+SMAX_CADENCES: dict[str, dict[str, Any]] = {
+    "paper": {"train_freq": (1, "episode"), "gradient_steps": 1},
+    "jaxmarl": dict(SMAX_CADENCE),
+}
 # Where an episode's wall time goes, in the order of the loop (docs/benchmarks.md defines each).
 PARTS = ("env", "acting", "storing", "sampling", "forward", "backward", "optimizer", "logging")
 # The breakdown's methods: QMIX as in METHODS, EMIX with EMIX's own defaults (whatever they are now).
@@ -74,7 +82,7 @@ def env_only(task: str, steps: int, n_envs: int = 1, num_cpus: int = 0) -> float
     :param n_envs: env copies stepped together
     :param num_cpus: worker processes for the copies (0: in this process)
     """
-    env = make_team_vec_env(make_env(task), n_envs, num_cpus)
+    env = build_team_env(task, n_envs=n_envs, num_cpus=num_cpus)
     env.seed(0)
     obs = env.reset()
     rng = np.random.default_rng(0)
@@ -89,14 +97,17 @@ def env_only(task: str, steps: int, n_envs: int = 1, num_cpus: int = 0) -> float
     return rate
 
 
-def model_for(task: str, **kwargs: Any) -> EMIX:
+def model_for(task: str, n_envs: int | None = None, num_cpus: int = 0, **kwargs: Any) -> EMIX:
     """
     An EMIX model with the paper's defaults on ``task``.
 
     :param task: preset name
+    :param n_envs: env copies (``None``: the preset's, else 1)
+    :param num_cpus: worker processes for the copies of a ParallelEnv
     :param kwargs: EMIX arguments to override
     """
-    return EMIX("MlpPolicy", make_env(task), seed=0, device="cpu", **kwargs)
+    env = build_team_env(task, n_envs=n_envs, num_cpus=num_cpus)
+    return EMIX("MlpPolicy", env, seed=0, device="cpu", **kwargs)
 
 
 def acting_only(task: str, steps: int, n_envs: int = 1, num_cpus: int = 0) -> float:
@@ -430,6 +441,71 @@ print(json.dumps({{"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_ma
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
+def machine_record(threads: int) -> dict[str, Any]:
+    """
+    What the figures were measured on, with the load averages before.
+
+    :param threads: torch threads
+    """
+    return {
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": th.__version__,
+        "torch_threads": threads,
+        # 1-, 5- and 15-minute load averages: a figure is only as quiet as the machine was.
+        "load_average_before": os.getloadavg(),
+    }
+
+
+def smax_compile_s(n_envs: int) -> float:
+    """
+    Seconds from building SMAX 3m's env to the end of its first step: tracing and compiling
+    its reset and step, measured in a fresh process (JAX caches compilations per process).
+
+    :param n_envs: env copies
+    """
+    code = f"""
+import time
+start = time.perf_counter()
+import numpy as np
+from sb3_emix.presets import build_team_env
+env = build_team_env("smax-3m", n_envs={n_envs})
+obs = env.reset()
+env.step((np.random.default_rng(0).random(obs["action_mask"].shape) * obs["action_mask"]).argmax(-1))
+print(time.perf_counter() - start)
+"""
+    run = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    return float(run.stdout.strip().splitlines()[-1])
+
+
+def smax_table(repeats: int, scale: float) -> dict[str, Any]:
+    """
+    SMAX 3m: env only, acting and training joint steps/s by env copies, at the paper's and
+    JaxMARL's cadences, with and without ``overlap_learning``, and the compile time.
+
+    :param repeats: measurements per figure (median)
+    :param scale: budget factor (0.1 with ``--quick``)
+    """
+    task, steps = "smax-3m", int(20_000 * scale)
+    rows = []
+    for n_envs in SMAX_N_ENVS:
+        # Fewer steps for one copy: each of its steps is a separate JAX call.
+        budget = max(n_envs * 16, steps // (8 if n_envs == 1 else 1))
+        row: dict[str, Any] = {"n_envs": n_envs}
+        row["env_only_sps"] = median_of(repeats, env_only, task, budget, n_envs)
+        row["acting_sps"] = median_of(repeats, acting_only, task, budget, n_envs)
+        for name, cadence in SMAX_CADENCES.items():
+            for overlap in (False, True):
+                key = f"train_{name}_{'overlap' if overlap else 'sequential'}_sps"
+                row[key] = median_of(
+                    repeats, training, task, budget, n_envs=n_envs, overlap_learning=overlap, **cadence
+                )
+        rows.append(row)
+        print(f"smax n_envs {n_envs}: {json.dumps(row)}", flush=True)
+    return {"task": task, "rows": rows, "compile_s": {n: smax_compile_s(n) for n in (1, 16)}}
+
+
 def main() -> None:
     """Run every measurement, print the table and write the JSON file."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -439,20 +515,16 @@ def main() -> None:
     parser.add_argument(
         "--out", help=f"JSON output file (default {RESULTS}; with --quick, none: smoke figures must not replace it)"
     )
+    parser.add_argument("--smax", action="store_true", help=f"SMAX 3m's table only, into {SMAX_RESULTS}")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     scale = 0.1 if args.quick else 1.0
+    if args.smax:
+        smax_main(args, scale)
+        return
     env_steps, act_steps, train_steps = int(5000 * scale), int(3000 * scale), int(2500 * scale)
     results: dict[str, Any] = {
-        "machine": {
-            "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(),
-            "python": platform.python_version(),
-            "torch": th.__version__,
-            "torch_threads": args.threads,
-            # 1-, 5- and 15-minute load averages: a figure is only as quiet as the machine was.
-            "load_average_before": os.getloadavg(),
-        },
+        "machine": machine_record(args.threads),
         "repeats": args.repeats,
         "tasks": {},
     }
@@ -514,6 +586,42 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
     print(f"\nwrote {out}")
+
+
+def smax_main(args: argparse.Namespace, scale: float) -> None:
+    """``--smax``: measure SMAX's table, print it and write its JSON file."""
+    results = {"machine": machine_record(args.threads), "repeats": args.repeats}
+    results["smax"] = smax_table(args.repeats, scale)
+    results["machine"]["load_average_after"] = os.getloadavg()
+    print_smax_table(results)
+    if args.out is None and args.quick:
+        print("\n--quick: no JSON file written (pass --out to keep these figures)")
+        return
+    out = Path(args.out or SMAX_RESULTS)
+    out.write_text(json.dumps(results, indent=2))
+    print(f"\nwrote {out}")
+
+
+def print_smax_table(results: dict[str, Any]) -> None:
+    """
+    Print SMAX's table as Markdown.
+
+    :param results: what :func:`smax_main` measured
+    """
+    machine = results["machine"]
+    print(f"\nSMAX 3m, joint env steps/s (median of {results['repeats']}; load {machine['load_average_before']})\n")
+    columns = ["env_only_sps", "acting_sps"] + [
+        f"train_{c}_{mode}_sps" for c in SMAX_CADENCES for mode in ("sequential", "overlap")
+    ]
+    print("| copies | " + " | ".join(c.removesuffix("_sps") for c in columns) + " |")
+    print("|---:|" + "---:|" * len(columns))
+    for row in results["smax"]["rows"]:
+        print(f"| {row['n_envs']} | " + " | ".join(f"{row[c]:,.0f}" for c in columns) + " |")
+    compile_s = results["smax"]["compile_s"]
+    print(
+        "\ncompile (env built to first step, fresh process): "
+        + ", ".join(f"{n} copies {v:.1f} s" for n, v in compile_s.items())
+    )
 
 
 # The two settings with speed targets (docs/benchmarks.md): EMIX with no arguments, and QMIX.

@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import EvalCallback
-from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecEnv
@@ -31,10 +30,21 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_emix.compare import compare, comparison_table, plot_comparison, scores_from_run_folders
 from sb3_emix.emix import DEFAULT_LOG_INTERVAL, EMIX
 from sb3_emix.envs.mpe import mpe2_module_name
+from sb3_emix.evaluation import evaluate_team
 from sb3_emix.policies import MIXERS, REMOVED_SURPRISE_UPDATES, SURPRISE_UPDATES, removed_reading_message
-from sb3_emix.presets import DEFAULT_TIMESTEPS, METHODS, PRESETS, get_preset, load_preset_file, make_env, method_name
+from sb3_emix.presets import (
+    DEFAULT_TIMESTEPS,
+    METHODS,
+    PRESETS,
+    build_team_env,
+    builds_copies,
+    get_preset,
+    load_preset_file,
+    make_env,
+    method_name,
+)
 from sb3_emix.record import RecordError, record
-from sb3_emix.vec_env import make_team_vec_env, team_env_settings
+from sb3_emix.vec_env import team_env_settings
 
 DEFAULT_PRESET = "simple_spread"
 
@@ -110,9 +120,19 @@ def _model_settings(model_kwargs: dict[str, Any]) -> dict[str, Any]:
 
 
 def _build_env(spec: str, env_kwargs: dict[str, Any]) -> Any:
-    """:func:`make_env`, with the user's mistakes turned into :class:`CLIError`."""
+    """:func:`make_env` (a team VecEnv too), with the user's mistakes turned into :class:`CLIError`."""
     try:
-        return make_env(spec, env_kwargs)
+        return make_env(spec, env_kwargs, allow_vec_env=True)
+    except (ImportError, AttributeError, TypeError, ValueError) as error:
+        raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
+
+
+def _build_team_env(
+    spec: str, env_kwargs: dict[str, Any], team_kwargs: dict[str, Any], n_envs: int | None = None, num_cpus: int = 0
+) -> VecEnv:
+    """:func:`build_team_env`, with the user's mistakes turned into :class:`CLIError`."""
+    try:
+        return build_team_env(spec, env_kwargs, n_envs, num_cpus, team_kwargs)
     except (ImportError, AttributeError, TypeError, ValueError) as error:
         raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
 
@@ -130,13 +150,6 @@ def _jsonable(value: Any) -> Any:
     return repr(value)
 
 
-def _evaluate(model: EMIX, env: VecEnv, n_episodes: int, seed: int) -> tuple[float, float]:
-    # Seeding the resets makes the untrained and trained evaluations start from the same episodes.
-    env.seed(seed)
-    mean, std = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)
-    return float(mean), float(std)
-
-
 def _read_progress(path: Path, x_key: str, y_key: str) -> tuple[np.ndarray, np.ndarray]:
     """Rows of SB3's progress.csv where both columns are set (other rows log other keys)."""
     xs, ys = [], []
@@ -149,14 +162,18 @@ def _read_progress(path: Path, x_key: str, y_key: str) -> tuple[np.ndarray, np.n
     return np.array(xs), np.array(ys)
 
 
-def plot_learning_curve(out_dir: Path, untrained_mean: float | None = None, title: str = "EMIX") -> Path:
+def plot_learning_curve(
+    out_dir: Path, untrained_mean: float | None = None, title: str = "EMIX", untrained_win_rate: float | None = None
+) -> Path:
     """
     Plot ``rollout/ep_rew_mean`` (epsilon-greedy training episodes) from ``progress.csv`` and the
-    greedy evaluations of ``evaluations.npz`` against joint env steps.
+    greedy evaluations of ``evaluations.npz`` against joint env steps; where the env reports wins
+    (SMAX), the greedy win rate in a second panel.
 
     :param out_dir: the run folder holding ``progress.csv`` and ``evaluations.npz``
     :param untrained_mean: greedy return before training, drawn at step 0
     :param title: plot title
+    :param untrained_win_rate: greedy win rate before training, drawn at step 0
     :return: path of the written ``learning_curve.png``
     """
     import matplotlib
@@ -164,26 +181,38 @@ def plot_learning_curve(out_dir: Path, untrained_mean: float | None = None, titl
     matplotlib.use("Agg")  # no display on servers and CI
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    eval_path = out_dir / "evaluations.npz"
+    data = dict(np.load(eval_path)) if eval_path.exists() else {}
+    wins = data.get("successes")
+    has_wins = wins is not None and wins.size > 0
+    fig, axes = plt.subplots(2 if has_wins else 1, 1, figsize=(7, 7 if has_wins else 4.5), sharex=True, squeeze=False)
+    ax = axes[0, 0]
     steps, returns = _read_progress(out_dir / "progress.csv", "time/total_timesteps", "rollout/ep_rew_mean")
     if len(steps):
         ax.plot(steps, returns, label="training episodes (epsilon-greedy, rollout/ep_rew_mean)")
-    eval_path = out_dir / "evaluations.npz"
-    eval_steps, eval_mean, eval_std = np.zeros(0), np.zeros(0), np.zeros(0)
-    if eval_path.exists():
-        data = np.load(eval_path)
-        eval_steps, eval_mean, eval_std = data["timesteps"], data["results"].mean(1), data["results"].std(1)
+    eval_steps = data.get("timesteps", np.zeros(0))
+    eval_mean = data["results"].mean(1) if "results" in data else np.zeros(0)
+    eval_std = data["results"].std(1) if "results" in data else np.zeros(0)
     if untrained_mean is not None:
         eval_steps = np.concatenate([[0], eval_steps])
         eval_mean = np.concatenate([[untrained_mean], eval_mean])
         eval_std = np.concatenate([[0.0], eval_std])
     if len(eval_steps):
         ax.errorbar(eval_steps, eval_mean, yerr=eval_std, marker="o", capsize=3, label="greedy evaluation (mean, std)")
-    ax.set_xlabel("joint env steps (time/total_timesteps)")
     ax.set_ylabel("team episode return")
     ax.set_title(title)
-    ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
+    if has_wins:
+        rates, win_steps = 100 * wins.mean(1), data["timesteps"]
+        if untrained_win_rate is not None:
+            rates, win_steps = np.concatenate([[100 * untrained_win_rate], rates]), np.concatenate([[0], win_steps])
+        axes[1, 0].plot(win_steps, rates, marker="o", color="tab:green", label="greedy win rate")
+        axes[1, 0].set_ylabel("win rate (%)")
+        axes[1, 0].set_ylim(-2, 102)
+        axes[1, 0].legend(loc="lower right")
+    for panel in axes[:, 0]:
+        panel.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("joint env steps (time/total_timesteps)")
     fig.tight_layout()
     path = out_dir / "learning_curve.png"
     fig.savefig(path, dpi=100)
@@ -249,9 +278,9 @@ def train(args: argparse.Namespace) -> int:
     out_dir = Path(args.output or f"runs/emix_{_run_name(args)}_seed{args.seed}")
 
     try:
-        train_env = make_team_vec_env(_build_env(spec, env_kwargs), args.n_envs, args.num_cpus, **team_kwargs)
+        train_env = _build_team_env(spec, env_kwargs, team_kwargs, args.n_envs, args.num_cpus)
         # A separate env for evaluations, so they neither disturb nor depend on the training episodes.
-        eval_env = make_team_vec_env(_build_env(spec, env_kwargs), **team_kwargs)
+        eval_env = _build_team_env(spec, env_kwargs, team_kwargs)
         model = EMIX("MlpPolicy", train_env, verbose=1, **run_kwargs, **model_kwargs)
     except (TypeError, ValueError) as error:
         raise CLIError(f"cannot train on {spec!r}: {error}") from error
@@ -260,14 +289,15 @@ def train(args: argparse.Namespace) -> int:
     logger = configure(str(out_dir), ["stdout", "csv"])
     model.set_logger(logger)
 
-    untrained = _evaluate(model, eval_env, args.eval_episodes, args.seed)
-    print(f"Untrained greedy team return: {untrained[0]:.3f} +/- {untrained[1]:.3f}")
+    # Seeding the resets makes the untrained and trained evaluations play the same episodes.
+    untrained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
+    print(f"Untrained greedy {untrained.describe()}")
     # eval_freq counts callback calls, one per step of all n_envs copies.
     eval_every = min(max(timesteps // 10, 1000), timesteps)
     eval_callback = EvalCallback(
         eval_env,
         n_eval_episodes=args.eval_episodes,
-        eval_freq=max(1, eval_every // args.n_envs),
+        eval_freq=max(1, eval_every // train_env.num_envs),
         log_path=str(out_dir),
         deterministic=True,
         verbose=0,
@@ -276,7 +306,7 @@ def train(args: argparse.Namespace) -> int:
         # SB3's progress bar is tqdm.rich, which warns on every run that it is experimental.
         warnings.filterwarnings("ignore", message="rich is experimental")
         model.learn(timesteps, callback=eval_callback, log_interval=args.log_interval, progress_bar=True)
-    trained = _evaluate(model, eval_env, args.eval_episodes, args.seed)
+    trained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
     if model._n_updates == 0:
         first = max(model.batch_size, model.learning_starts)
         print(
@@ -290,7 +320,8 @@ def train(args: argparse.Namespace) -> int:
     model.env.close()
     eval_env.close()
 
-    plot_learning_curve(out_dir, untrained[0], title=f"{method} on {_run_name(args)} (seed {args.seed})")
+    title = f"{method} on {_run_name(args)} (seed {args.seed})"
+    plot_learning_curve(out_dir, untrained.return_mean, title=title, untrained_win_rate=untrained.win_rate)
     gif = None if args.no_gif else _record_run(model, spec, env_kwargs, out_dir, args.seed)
     wall_time = time.perf_counter() - start
     summary = {
@@ -302,10 +333,12 @@ def train(args: argparse.Namespace) -> int:
         "timesteps": timesteps,
         "seed": args.seed,
         "wall_time_s": round(wall_time, 2),
-        "untrained_return_mean": untrained[0],
-        "untrained_return_std": untrained[1],
-        "trained_return_mean": trained[0],
-        "trained_return_std": trained[1],
+        "untrained_return_mean": untrained.return_mean,
+        "untrained_return_std": untrained.return_std,
+        "trained_return_mean": trained.return_mean,
+        "trained_return_std": trained.return_std,
+        "untrained_win_rate": untrained.win_rate,
+        "trained_win_rate": trained.win_rate,
         "n_updates": model._n_updates,
         "overlap_learning": overlap,
         "gif": None if gif is None else gif.name,
@@ -315,7 +348,7 @@ def train(args: argparse.Namespace) -> int:
                 "model_kwargs": model_kwargs,
                 "model_settings": model_settings,
                 "team_settings": team_env_settings(model.env),
-                "n_envs": args.n_envs,
+                "n_envs": train_env.num_envs,
                 "num_cpus": args.num_cpus,
                 "eval_episodes": args.eval_episodes,
                 "eval_every": eval_every,
@@ -327,30 +360,41 @@ def train(args: argparse.Namespace) -> int:
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(
-        f"Greedy team return over {args.eval_episodes} episodes: untrained {untrained[0]:.3f} +/- {untrained[1]:.3f}"
-        f" -> trained {trained[0]:.3f} +/- {trained[1]:.3f} after {model._n_updates} gradient steps;"
-        f" wall time {wall_time:.1f} s; run folder {out_dir}"
+        f"Greedy evaluation: untrained {untrained.describe()} -> trained {trained.describe()} after "
+        f"{model._n_updates} gradient steps; wall time {wall_time:.1f} s; run folder {out_dir}"
     )
     return 0
+
+
+def _recording_env(spec: str, env_kwargs: dict[str, Any]) -> Any:
+    """
+    The env a recording plays: one copy of a team VecEnv that draws itself (SMAX's), or the
+    ParallelEnv built with ``render_mode="rgb_array"``.
+    """
+    if builds_copies(spec):
+        return _build_team_env(spec, env_kwargs, {}, n_envs=1)
+    probe = _build_env(spec, env_kwargs)
+    modes = probe.metadata.get("render_modes", [])
+    probe.close()
+    if "rgb_array" not in modes:
+        raise CLIError(f"the env has no rgb_array render mode (render_modes {modes})")
+    try:
+        return make_env(spec, {**env_kwargs, "render_mode": "rgb_array"})
+    except TypeError as error:
+        raise CLIError(f"{spec!r} takes no render_mode, so it cannot be recorded ({error})") from error
 
 
 def _record_run(model: EMIX, spec: str, env_kwargs: dict[str, Any], out_dir: Path, seed: int) -> Path | None:
     """
     One greedy episode of the trained model as ``policy_episode0_return<R>.gif`` in the run
-    folder, when the env can render ``rgb_array`` frames; otherwise a line that says why not.
+    folder, when the env can draw frames; otherwise a line that says why not.
 
     :return: the GIF's path, or ``None``
     """
-    probe = _build_env(spec, env_kwargs)
-    modes = probe.metadata.get("render_modes", [])
-    probe.close()
-    if "rgb_array" not in modes:
-        print(f"No GIF of the policy: the env has no rgb_array render mode (render_modes {modes}).")
-        return None
     try:
-        recordings = record(model, _build_env(spec, {**env_kwargs, "render_mode": "rgb_array"}), out_dir / "policy")
+        recordings = record(model, _recording_env(spec, env_kwargs), out_dir / "policy", seed=seed)
     except (CLIError, RecordError) as error:
-        print(f"No GIF of the policy: {error}")
+        print(f"No GIF of the policy: {error}.")
         return None
     print(f"Recorded a greedy episode: {recordings[0].paths[0]}")
     return recordings[0].paths[0]
@@ -366,12 +410,7 @@ def record_command(args: argparse.Namespace) -> int:
     th.set_num_threads(args.threads)
     model = _load_model(args, env=None)
     _, spec, env_kwargs = _resolve_env(args)
-    try:
-        env = make_env(spec, {**env_kwargs, "render_mode": "rgb_array"})
-    except TypeError as error:
-        raise CLIError(f"{spec!r} takes no render_mode, so it cannot be recorded ({error})") from error
-    except (ImportError, AttributeError, ValueError) as error:
-        raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
+    env = _recording_env(spec, env_kwargs)
     stem = Path(args.output) / Path(args.model).stem
     try:
         recordings = record(model, env, stem, n_episodes=args.episodes, seed=args.seed, fps=args.fps)
@@ -429,9 +468,9 @@ def evaluate(args: argparse.Namespace) -> int:
     # says which sizes differ when the env is not the one the model was trained on.
     model = _load_model(args, env=_build_env(spec, env_kwargs))
     env = model.get_env()
-    mean, std = _evaluate(model, env, args.episodes, args.seed)
+    result = evaluate_team(model, env, args.episodes, args.seed)
     env.close()
-    print(f"Greedy team return over {args.episodes} episodes: mean {mean:.3f} std {std:.3f}")
+    print(f"Greedy {result.describe()}")
     return 0
 
 
@@ -626,7 +665,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_parser.add_argument("--n-target-mixers", type=_positive_int, help="target mixers of the Maxmin target")
     # From the registry, so a mixer added there is selectable here without touching the CLI.
     train_parser.add_argument("--mixer", choices=list(MIXERS), help="mixing network")
-    train_parser.add_argument("--n-envs", type=_positive_int, default=1, help="env copies stepped together (default 1)")
+    train_parser.add_argument(
+        "--n-envs", type=_positive_int, help="env copies stepped together (default: the preset's, else 1)"
+    )
     train_parser.add_argument("--num-cpus", type=int, default=0, help="worker processes for the copies (default 0)")
     _add_overlap_option(train_parser, "on for --device cpu with 2 or more cores, off otherwise")
     train_parser.add_argument(

@@ -3,10 +3,10 @@
 Each preset is a plain dict, usable from Python without the CLI::
 
     from sb3_emix import EMIX
-    from sb3_emix.presets import get_preset, make_env
+    from sb3_emix.presets import build_team_env, get_preset
 
     preset = get_preset("simple_spread")
-    env = make_team_vec_env(make_env("simple_spread"), **preset["team_kwargs"])
+    env = build_team_env("simple_spread")
     model = EMIX("MlpPolicy", env, **preset["model_kwargs"])
     model.learn(preset["timesteps"])
 
@@ -35,9 +35,11 @@ from typing import Any
 
 import torch as th
 from pettingzoo.utils.env import ParallelEnv
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import EMIX
 from sb3_emix.utils import atomic_save
+from sb3_emix.vec_env import as_team_vec_env, make_team_vec_env
 
 # Joint env steps of a run whose preset does not say (``--env`` without ``--preset``).
 DEFAULT_TIMESTEPS = 100_000
@@ -74,6 +76,36 @@ def method_name(settings: dict[str, Any]) -> str:
         name = "QMIX" if settings["n_target_mixers"] == 1 else "TwinQMIX"
     differ = {k: settings[k] for k, v in METHODS[name].items() if settings[k] != v}
     return name + (f" ({', '.join(f'{k}={v}' for k, v in differ.items())})" if differ else "")
+
+
+# SMAX maps with a preset: those of the paper's Table 1 that SMAX has, smallest first.
+SMAX_MAPS = ("3m", "8m", "2s3z", "3s5z", "3s_vs_5z", "5m_vs_6m", "10m_vs_11m")
+# JaxMARL's QMIX cadence on SMAX (baselines/QLearning/config/alg/qmix_rnn_smax.yaml): 16 copies,
+# 128 steps of each between rounds of 8 gradient steps. The paper's (one gradient step per
+# episode) costs about 7x more compute per env step here (docs/usage.md, "SMAX").
+SMAX_N_ENVS = 16
+SMAX_CADENCE = {"train_freq": (128, "step"), "gradient_steps": 8}
+
+
+def smax_preset(map_name: str) -> dict[str, Any]:
+    """
+    The preset of an SMAX map: EMIX's defaults (the paper's hyperparameters) at JaxMARL's cadence.
+
+    :param map_name: an SMAX map (:data:`SMAX_MAPS`)
+    :return: the preset dict
+    """
+    return {
+        "env": "sb3_emix.envs:smax",
+        "env_kwargs": {"map_name": map_name, "n_envs": SMAX_N_ENVS},
+        "team_kwargs": {},
+        "model_kwargs": dict(SMAX_CADENCE),
+        "timesteps": 1_000_000,
+        "description": (
+            f"SMAX {map_name} (JaxMARL's SMAC in JAX) against the heuristic enemies, {SMAX_N_ENVS} copies; "
+            "the paper's hyperparameters at JaxMARL's cadence (8 gradient steps per 128 steps of the "
+            "copies); greedy win rate reported. Needs the smax extra."
+        ),
+    }
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -143,6 +175,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "(summed). Adam at lr 5e-4, epsilon over 200k steps; untuned: nothing learned in 25k steps."
         ),
     },
+    **{f"smax-{map_name}": smax_preset(map_name) for map_name in SMAX_MAPS},
     "climbing": {
         "env": "sb3_emix.envs:climbing_game",
         "env_kwargs": {"n_steps": 1},
@@ -204,13 +237,16 @@ def load_callable(spec: str) -> Any:
     return target
 
 
-def make_env(preset_or_spec: str, env_kwargs: dict[str, Any] | None = None) -> ParallelEnv:
+def make_env(
+    preset_or_spec: str, env_kwargs: dict[str, Any] | None = None, allow_vec_env: bool = False
+) -> ParallelEnv | VecEnv:
     """
     Build a PettingZoo ParallelEnv from a preset name or a ``"module:callable"`` spec.
 
     :param preset_or_spec: a name in :data:`PRESETS` (its ``env_kwargs`` are the defaults) or a
         ``"module:callable"`` that returns a ParallelEnv
     :param env_kwargs: keyword arguments for the callable, merged over the preset's
+    :param allow_vec_env: also accept a team VecEnv (SMAX's copies; :func:`build_team_env`)
     :return: the env
     """
     kwargs = dict(env_kwargs or {})
@@ -223,12 +259,62 @@ def make_env(preset_or_spec: str, env_kwargs: dict[str, Any] | None = None) -> P
     if not callable(factory):
         raise TypeError(f"{spec!r} is a {type(factory).__name__}, not a callable returning a ParallelEnv")
     env = factory(**kwargs)
+    if allow_vec_env and isinstance(env, VecEnv):
+        return env
     if not isinstance(env, ParallelEnv):
+        if isinstance(env, VecEnv):
+            raise TypeError(
+                f"{spec!r} builds a VecEnv of its own copies (n_envs), not a ParallelEnv: "
+                "build it with build_team_env, or pass it to EMIX as it is"
+            )
         raise TypeError(
             f"{spec!r} returned a {type(env).__name__}, not a PettingZoo ParallelEnv. For an AEC env, "
             "point at its parallel_env constructor instead."
         )
     return env
+
+
+def builds_copies(preset_or_spec: str) -> bool:
+    """
+    Whether the env of a preset or spec is a team VecEnv that builds its copies itself (its
+    callable takes ``n_envs``, as SMAX's does), rather than a ParallelEnv.
+
+    :param preset_or_spec: a name in :data:`PRESETS` or a ``"module:callable"`` spec
+    :return: the answer
+    """
+    spec = PRESETS[preset_or_spec]["env"] if preset_or_spec in PRESETS else preset_or_spec
+    return "n_envs" in inspect.signature(load_callable(spec)).parameters
+
+
+def build_team_env(
+    preset_or_spec: str,
+    env_kwargs: dict[str, Any] | None = None,
+    n_envs: int | None = None,
+    num_cpus: int = 0,
+    team_kwargs: dict[str, Any] | None = None,
+) -> VecEnv:
+    """
+    The team VecEnv of a preset or env spec, for the CLI, tuning and the benchmarks alike: a
+    ParallelEnv is wrapped by :func:`~sb3_emix.make_team_vec_env` with the preset's
+    ``team_kwargs``; a callable that builds a team VecEnv itself (SMAX's batched copies) gets
+    the copies as its ``n_envs`` argument.
+
+    :param preset_or_spec: a name in :data:`PRESETS` or a ``"module:callable"`` spec
+    :param env_kwargs: keyword arguments for the callable, merged over the preset's
+    :param n_envs: env copies (``None``: the preset's, else 1)
+    :param num_cpus: worker processes for the copies of a ParallelEnv
+    :param team_kwargs: team settings (``None``: the preset's, else the defaults)
+    :return: the team VecEnv
+    """
+    kwargs = dict(env_kwargs or {})
+    if team_kwargs is None:
+        team_kwargs = PRESETS[preset_or_spec]["team_kwargs"] if preset_or_spec in PRESETS else {}
+    if builds_copies(preset_or_spec):
+        if n_envs is not None:
+            kwargs["n_envs"] = n_envs
+        env = make_env(preset_or_spec, kwargs, allow_vec_env=True)
+        return as_team_vec_env(env, **team_kwargs)
+    return make_team_vec_env(make_env(preset_or_spec, kwargs), n_envs or 1, num_cpus, **team_kwargs)
 
 
 def complete_preset(preset: dict[str, Any]) -> dict[str, Any]:

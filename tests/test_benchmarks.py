@@ -123,3 +123,47 @@ def test_paired_ratio_is_the_median_of_the_per_round_ratios():
     ratio = module.paired_ratio([2.0, 3.0, 8.0], [1.0, 1.0, 2.0])
     assert ratio["median"] == 3.0 and ratio["rounds"] == 3
     assert 2.0 <= ratio["ci95"][0] <= 3.0 <= ratio["ci95"][1] <= 4.0
+
+
+def test_a_learning_run_killed_after_a_checkpoint_resumes_to_the_same_curve(tmp_path, monkeypatch):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_runs
+
+    small = {"learning_starts": 4, "batch_size": 4, "target_update_interval": 5, "exploration_steps": 600}
+    monkeypatch.setattr(learning_runs, "model_kwargs_for", lambda task, method: {**small, "beta": 0.1})
+
+    def spec(out):
+        # simple_spread's 25-step episodes: a segment boundary cuts episodes in progress.
+        return learning_runs.RunSpec("simple_spread", "EMIX", 3, 1200, 200, 2, str(out), checkpoint_every=400)
+
+    def curve(path):
+        return [{k: v for k, v in row.items() if k != "wall_time_s"} for row in learning_runs.read_run_csv(path)]
+
+    whole = learning_runs.run_one(spec(tmp_path / "whole"))
+    assert whole["timesteps"] == 1200 and not spec(tmp_path / "whole").checkpoint_dir.exists()
+
+    save = learning_runs._save_checkpoint
+    saved = []
+
+    def save_then_die(model, run, rows, wall_time):
+        save(model, run, rows, wall_time)
+        saved.append(model.num_timesteps)
+        if len(saved) == 2:
+            raise KeyboardInterrupt  # killed after its second checkpoint
+
+    monkeypatch.setattr(learning_runs, "_save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        learning_runs.run_one(spec(tmp_path / "killed"))
+    assert saved == [400, 800] and not spec(tmp_path / "killed").csv_path.exists()
+    monkeypatch.setattr(learning_runs, "_save_checkpoint", save)
+    resumed = learning_runs.run_one(spec(tmp_path / "killed"))
+    assert resumed["timesteps"] == 1200
+    assert curve(spec(tmp_path / "killed").csv_path) == curve(spec(tmp_path / "whole").csv_path)
+
+
+def test_a_checkpoint_interval_that_splits_an_evaluation_interval_is_refused():
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_runs
+
+    with pytest.raises(ValueError, match=r"checkpoint_every \(150\) must be a multiple of eval_every \(100\)"):
+        learning_runs.RunSpec("climbing", "EMIX", 0, 600, 100, 3, "out", checkpoint_every=150)

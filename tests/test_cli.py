@@ -12,12 +12,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from pettingzoo.utils.env import ParallelEnv
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix import EMIX, cli
 from sb3_emix.cli import _model_settings, build_parser, main
 from sb3_emix.policies import MIXERS, VDNMixer
-from sb3_emix.presets import METHODS, PRESETS, get_preset, make_env, method_name
+from sb3_emix.presets import METHODS, PRESETS, build_team_env, get_preset, method_name
+from sb3_emix.vec_env import check_team_vec_env
 
 REPO = Path(__file__).resolve().parents[1]
 SUMMARY_KEYS = {
@@ -67,7 +68,7 @@ def test_train_writes_run_folder(trained_run):
     with (out_dir / "progress.csv").open() as file:
         updates = [float(row["train/n_updates"]) for row in csv.DictReader(file) if row.get("train/n_updates")]
     assert updates and max(updates) > 0
-    assert re.search(r"untrained -?\d+\.\d+ .* trained -?\d+\.\d+ .*wall time", stdout.splitlines()[-1])
+    assert re.search(r"untrained return -?\d+\.\d+ .* trained return -?\d+\.\d+ .*wall time", stdout.splitlines()[-1])
 
 
 def test_a_run_too_short_to_train_says_so(tmp_path, capsys):
@@ -120,7 +121,9 @@ def test_the_method_is_named_from_its_settings(settings, name):
 def test_a_qmix_run_is_titled_and_summarised_as_qmix(tmp_path, monkeypatch):
     titles = []
     plot = cli.plot_learning_curve
-    monkeypatch.setattr(cli, "plot_learning_curve", lambda *a, title: titles.append(title) or plot(*a, title=title))
+    monkeypatch.setattr(
+        cli, "plot_learning_curve", lambda *a, title, **kw: titles.append(title) or plot(*a, title=title, **kw)
+    )
     argv = ["train", "--preset", "climbing", "--beta", "0", "--n-target-mixers", "1", "--timesteps", "5"]
     assert main([*argv, "--eval-episodes", "1", "--output", str(tmp_path)]) == 0
     assert titles == ["QMIX on climbing (seed 0)"]
@@ -209,7 +212,7 @@ def test_help_shows_the_options_counted_in_episodes():
 def test_evaluate_prints_mean_and_std(trained_run, capsys):
     _, out_dir, _ = trained_run
     assert main(["evaluate", str(out_dir / "model.zip"), "--episodes", "2"]) == 0
-    assert re.search(r"mean -?\d+\.\d+ std \d+\.\d+", capsys.readouterr().out)
+    assert re.search(r"return -?\d+\.\d+ \+/- \d+\.\d+ \(2 episodes\)$", capsys.readouterr().out.strip())
 
 
 @pytest.mark.parametrize(
@@ -277,8 +280,13 @@ def test_preset_envs_build(name):
         pytest.importorskip("lbforaging")
     if name.startswith("rware"):
         pytest.importorskip("rware")
+    if name.startswith("smax"):
+        pytest.importorskip("jaxmarl")
     pytest.importorskip(module)
-    assert isinstance(make_env(name, {}), ParallelEnv)
+    env = build_team_env(name, n_envs=2)
+    assert isinstance(env, VecEnv) and env.num_envs == 2
+    check_team_vec_env(env)
+    env.close()
 
 
 @pytest.mark.parametrize(

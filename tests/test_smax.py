@@ -48,15 +48,37 @@ def test_an_unknown_map_is_named_with_the_maps_there_are():
         SMAXVecEnv("4m")
 
 
-def _team_view(jax_env, obs: dict, state) -> dict[str, np.ndarray]:
+def _team_view(jax_env, obs: dict, state, scale: np.ndarray) -> dict[str, np.ndarray]:
     agents = jax_env.agents
     avail = jax_env.get_avail_actions(state)
     return {
         "obs": np.stack([np.asarray(obs[a]) for a in agents]),
-        "state": np.asarray(obs["world_state"]),
+        "state": np.maximum(np.asarray(obs["world_state"]) * scale, np.float32(0)),
         "action_mask": np.stack([np.asarray(avail[a]) for a in agents]).astype(np.int8),
         "alive": np.asarray(state.state.unit_alive[: jax_env.num_allies]).astype(np.int8),
     }
+
+
+def test_the_world_state_is_scaled_into_zero_one_as_smac_scales_its_state(env):
+    inner: SMAXVecEnv = env.venv
+    game = inner.smax._env
+    per_unit = len(game.own_features)
+    scale = inner.state_scale
+    # 3m: 6 units of 10 features, then 6 teams and 6 type numbers.
+    assert scale.shape == (6 * per_unit + 12,)
+    assert scale[1] == scale[2] == np.float32(1 / 32) and scale[per_unit + 1] == np.float32(1 / 32)
+    assert scale[3] == np.float32(1 / max(game.unit_type_weapon_cooldowns))
+    np.testing.assert_array_equal(scale[-12:-6], 1.0)
+    np.testing.assert_allclose(scale[-6:], 1 / 5)
+    env.seed(3)
+    obs = env.reset()
+    rng = np.random.default_rng(3)
+    low, high = np.inf, -np.inf
+    for _ in range(80):
+        mask = obs["action_mask"].astype(bool)
+        obs, *_ = env.step(np.array([[rng.choice(np.flatnonzero(m)) for m in copy] for copy in mask]))
+        low, high = min(low, obs["state"].min()), max(high, obs["state"].max())
+    assert low == 0.0 and 0.9 < high <= 1.1
 
 
 def test_one_copy_of_the_batched_env_steps_as_jaxmarls_own_env_with_the_same_keys(env):
@@ -73,7 +95,7 @@ def test_one_copy_of_the_batched_env_steps_as_jaxmarls_own_env_with_the_same_key
     rng = np.random.default_rng(0)
     ends = 0
     for step in range(60):
-        expected = _team_view(jax_env, own_obs, state)
+        expected = _team_view(jax_env, own_obs, state, inner.state_scale)
         for name, value in expected.items():
             np.testing.assert_allclose(obs[name][0], value, rtol=0, atol=0, err_msg=f"{name} at step {step}")
         mask = obs["action_mask"].astype(bool)

@@ -95,15 +95,23 @@ class SMAXVecEnv(VecEnv):
     episode's largest return is 20). An episode ends at the battle's end (terminated: every ally
     or every enemy dead) or after ``max_steps + 1`` steps (truncated: SMAX checks its limit before
     counting the step); its info holds ``terminal_observation``,
-    ``terminated``, ``TimeLimit.truncated`` and ``won`` (every enemy dead, an ally alive).
+    ``terminated``, ``TimeLimit.truncated``, and ``won`` (every enemy dead, an ally alive) also as
+    SB3's ``is_success``, so ``EvalCallback`` logs the win rate as ``eval/success_rate``.
 
     Randomness comes from one JAX key, from :meth:`seed` (the next reset's) or fresh entropy:
     each reset splits it in two, keeps one half and splits the other into the copies' keys; each
     step does the same, and each copy's step key is split as jaxmarl's own ``step`` splits it
     (one half for the transition, one for the reset of a finished episode).
 
+    The world state is SMAX's scaled into [0, 1] as SMAC scales its state (``state_scale``):
+    positions by the map's size, weapon cooldowns by the longest (and those below 0, a ready
+    weapon in SMAX, at 0), unit types by the largest. SMAX gives them in map units, seconds and
+    type numbers (positions up to 32, cooldowns down to -20), which the mixer's hypernetworks
+    would turn into weights 30 times larger than the rest.
+
     :param map_name: an SMAX scenario (:func:`smax_maps`)
     :param n_envs: copies stepped together
+    :param normalize_state: scale the world state into [0, 1] (``False``: SMAX's own values)
     :param env_kwargs: keyword arguments of jaxmarl's ``HeuristicEnemySMAX`` (``max_steps``,
         ``won_battle_bonus``, ``enemy_shoots``, ...)
     """
@@ -111,7 +119,7 @@ class SMAXVecEnv(VecEnv):
     render_mode = "rgb_array"
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, map_name: str, n_envs: int = 8, **env_kwargs: Any) -> None:
+    def __init__(self, map_name: str, n_envs: int = 8, normalize_state: bool = True, **env_kwargs: Any) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer (env copies), got {n_envs!r}")
         smax_env = _import_jaxmarl()
@@ -133,12 +141,15 @@ class SMAXVecEnv(VecEnv):
         # The team env's own settings (vec_env.team_env_settings): units die mid-battle, and the
         # reward is already the team's.
         self.black_death, self.reward_aggregation = True, "sum"
+        self.state_scale = self._state_scale(env) if normalize_state else None
+        scale = None if self.state_scale is None else jnp.asarray(self.state_scale)
 
         def team_view(obs: dict, state: Any) -> tuple:
             avail = env.get_avail_actions(state)
             return (
                 jnp.stack([obs[a] for a in agents]),
-                obs["world_state"],
+                # SMAX's cooldowns keep falling below 0 once the weapon is ready: 0 is "ready".
+                obs["world_state"] if scale is None else jnp.maximum(obs["world_state"] * scale, 0.0),
                 jnp.stack([avail[a] for a in agents]),
                 state.state.unit_alive[:n_allies],
             )
@@ -189,6 +200,20 @@ class SMAXVecEnv(VecEnv):
             }
         )
         super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([n_actions] * self.n_agents))
+
+    @staticmethod
+    def _state_scale(env: Any) -> np.ndarray:
+        """The factor of each world-state feature that brings it into [0, 1] (SMAX's layout)."""
+        game = env._env
+        features = list(game.own_features)
+        per_unit = np.ones(len(features), dtype=np.float32)
+        per_unit[features.index("position_x")] = 1.0 / float(game.map_width)
+        per_unit[features.index("position_y")] = 1.0 / float(game.map_height)
+        per_unit[features.index("weapon_cooldown")] = 1.0 / float(np.max(game.unit_type_weapon_cooldowns))
+        n_units, n_types = game.num_agents, len(game.unit_type_health)
+        # After the units' features: each unit's team (0 or 1), then its type number.
+        types = np.full(n_units, 1.0 / (n_types - 1), np.float32)
+        return np.concatenate([np.tile(per_unit, n_units), np.ones(n_units, np.float32), types])
 
     def _keys(self) -> Any:
         """One key per copy, from the env's key (which moves on)."""
@@ -256,6 +281,8 @@ class SMAXVecEnv(VecEnv):
                         "terminated": bool(battle_over[i]),
                         "TimeLimit.truncated": not battle_over[i],
                         "won": bool(won[i]),
+                        # SB3's name for it: EvalCallback and the rollout logs report success rates.
+                        "is_success": bool(won[i]),
                     }
                 )
         return obs, np.asarray(rewards, dtype=np.float32) * self.reward_scale, dones, infos
@@ -323,7 +350,9 @@ class SMAXVecEnv(VecEnv):
         return [False for _ in self._get_indices(indices)]
 
 
-def smax(map_name: str = "3m", n_envs: int = 8, jax_threads: int | None = 1, **env_kwargs: Any) -> VecEnv:
+def smax(
+    map_name: str = "3m", n_envs: int = 8, jax_threads: int | None = 1, normalize_state: bool = True, **env_kwargs: Any
+) -> VecEnv:
     """
     SMAX's ``map_name`` against the heuristic enemies, ``n_envs`` copies in one jitted step
     (:class:`SMAXVecEnv`), in SB3's ``VecMonitor`` so episodes are counted and logged. Pass it to
@@ -333,6 +362,7 @@ def smax(map_name: str = "3m", n_envs: int = 8, jax_threads: int | None = 1, **e
     :param n_envs: copies stepped together
     :param jax_threads: run JAX on one thread (``1``, the default) or leave XLA's own setting
         (``None``); it acts only if jax has not been imported yet in this process
+    :param normalize_state: scale the world state into [0, 1] as SMAC does (:class:`SMAXVecEnv`)
     :param env_kwargs: keyword arguments of jaxmarl's ``HeuristicEnemySMAX``
     :return: the team VecEnv
     """
@@ -340,4 +370,4 @@ def smax(map_name: str = "3m", n_envs: int = 8, jax_threads: int | None = 1, **e
         raise ValueError(f"jax_threads must be 1 or None (XLA's own setting), got {jax_threads!r}")
     if jax_threads == 1 and "jax" not in sys.modules:
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_XLA_FLAGS}".strip()
-    return VecMonitor(SMAXVecEnv(map_name, n_envs, **env_kwargs))
+    return VecMonitor(SMAXVecEnv(map_name, n_envs, normalize_state, **env_kwargs))
