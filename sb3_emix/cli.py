@@ -430,11 +430,12 @@ def compare_command(args: argparse.Namespace) -> int:
     :return: exit status
     """
     try:
-        scores, task = scores_from_run_folders(args.runs)
+        scores, task, metric = scores_from_run_folders(args.runs)
         baseline = args.baseline or next(iter(scores))
         result = compare(scores, baseline, task=task)
     except (ImportError, ValueError) as error:
         raise CLIError(str(error)) from error
+    print(f"Final greedy {metric} of each run, {task}:")
     print(comparison_table(result))
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)

@@ -161,26 +161,36 @@ def comparison_table(result: Comparison) -> str:
     return "\n".join(lines)
 
 
-def scores_from_run_folders(folders: Sequence[str | Path]) -> tuple[dict[str, list[float]], str]:
+def scores_from_run_folders(folders: Sequence[str | Path]) -> tuple[dict[str, list[float]], str, str]:
     """
-    The final greedy returns of ``sb3-emix train`` run folders, grouped by method.
+    The final greedy scores of ``sb3-emix train`` run folders, grouped by method: the win rate
+    (in %) where every run has one (SMAX), the team return otherwise.
 
     :param folders: run folders, each with the ``summary.json`` that ``sb3-emix train`` writes
-    :return: ``{method: [trained_return_mean, ...]}`` and the task's name
+    :return: ``{method: [score, ...]}``, the task's name and the metric (``"win rate (%)"`` or
+        ``"team return"``)
+    :raises ValueError: a folder is not a run, or the runs differ in task or budget
     """
-    scores: dict[str, list[float]] = {}
-    tasks = set()
+    summaries = []
     for folder in folders:
         path = Path(folder) / "summary.json"
         try:
             summary = json.loads(path.read_text())
-            method, value = summary["method"], float(summary["trained_return_mean"])
+            summary["method"], float(summary["trained_return_mean"]), int(summary["timesteps"])
         except FileNotFoundError:
             raise ValueError(f"{folder} is not a run folder of sb3-emix train: it has no summary.json") from None
         except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{path} is not a summary of sb3-emix train ({error})") from None
-        tasks.add(summary.get("preset") or summary.get("env") or "")
-        scores.setdefault(method, []).append(value)
+        summaries.append(summary)
+    tasks = {s.get("preset") or s.get("env") or "" for s in summaries}
     if len(tasks) > 1:
         raise ValueError(f"the run folders are of different tasks {sorted(tasks)}: compare one task at a time")
-    return scores, tasks.pop() if tasks else ""
+    budgets = sorted({int(s["timesteps"]) for s in summaries})
+    if len(budgets) > 1:
+        raise ValueError(f"the run folders have different budgets {budgets} (timesteps): compare runs of one budget")
+    wins = all(s.get("trained_win_rate") is not None for s in summaries)
+    scores: dict[str, list[float]] = {}
+    for summary in summaries:
+        value = 100 * float(summary["trained_win_rate"]) if wins else float(summary["trained_return_mean"])
+        scores.setdefault(summary["method"], []).append(value)
+    return scores, tasks.pop() if tasks else "", "win rate (%)" if wins else "team return"

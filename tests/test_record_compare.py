@@ -67,10 +67,10 @@ def test_the_main_job_writes_a_gif_of_the_trained_policy_unless_told_not_to(tmp_
         assert [g.name for g in gifs] == [summary["gif"]] and iio.imread(gifs[0]).shape[0] == 5
 
 
-def run_folder(tmp_path, name: str, method: str, value: float, preset: str = "climbing"):
+def run_folder(tmp_path, name: str, method: str, value: float, preset: str = "climbing", **extra):
     folder = tmp_path / name
     folder.mkdir()
-    summary = {"method": method, "trained_return_mean": value, "preset": preset}
+    summary = {"method": method, "trained_return_mean": value, "preset": preset, "timesteps": 5000, **extra}
     (folder / "summary.json").write_text(json.dumps(summary))
     return folder
 
@@ -96,7 +96,32 @@ def test_compare_command_groups_run_folders_by_method_and_writes_one_figure(tmp_
     assert (tmp_path / "c" / "comparison.png").stat().st_size > 0
     out = capsys.readouterr().out
     assert "| EMIX | 3 |" in out and "(baseline)" in out
-    assert scores_from_run_folders(folders)[0] == {"QMIX": [5.0, 7.0, 5.0], "EMIX": [7.0, 11.0, 7.0]}
+    assert scores_from_run_folders(folders) == (
+        {"QMIX": [5.0, 7.0, 5.0], "EMIX": [7.0, 11.0, 7.0]},
+        "climbing",
+        "team return",
+    )
+
+
+def test_compare_ranks_smax_runs_by_their_win_rate(tmp_path, capsys):
+    folders = [
+        run_folder(tmp_path, f"{m}{i}", m, 10.0 - i, preset="smax-3m", trained_win_rate=w)
+        for m, rates in (("QMIX", [0.25, 0.5]), ("EMIX", [0.75, 1.0]))
+        for i, w in enumerate(rates)
+    ]
+    assert scores_from_run_folders(folders) == (
+        {"QMIX": [25.0, 50.0], "EMIX": [75.0, 100.0]},
+        "smax-3m",
+        "win rate (%)",
+    )
+    assert main(["compare", *map(str, folders), "--baseline", "QMIX", "--output", str(tmp_path / "c")]) == 0
+    assert "Final greedy win rate (%) of each run, smax-3m" in capsys.readouterr().out
+
+
+def test_compare_refuses_runs_of_different_budgets(tmp_path):
+    runs = [run_folder(tmp_path, "a", "QMIX", 1.0), run_folder(tmp_path, "b", "QMIX", 2.0, timesteps=100_000)]
+    with pytest.raises(ValueError, match=r"different budgets \[5000, 100000\]"):
+        scores_from_run_folders(runs)
 
 
 def test_compare_refuses_folders_that_are_not_runs_or_mix_tasks(tmp_path, capsys):

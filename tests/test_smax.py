@@ -6,6 +6,8 @@ One small map, compiled once for the module (the first JIT takes 10-20 s). Skipp
 
 from __future__ import annotations
 
+import json
+import re
 import sys
 
 import numpy as np
@@ -180,3 +182,32 @@ def test_a_greedy_battle_is_recorded_as_a_gif(env, tmp_path):
     model = EMIX("MlpPolicy", env, seed=0, **SMALL)
     (recording,) = record(model, env, tmp_path / "battle")
     assert recording.paths[0].exists() and recording.n_frames >= 2
+
+
+def test_the_cli_trains_evaluates_and_records_smax_with_win_rates_and_overlapped_learning(tmp_path, capfd):
+    pytest.importorskip("jaxmarl")
+    from sb3_emix.cli import main
+
+    run = tmp_path / "run"
+    env_args = ["--preset", "smax-3m", "--env-kwargs", '{"n_envs": 2}']
+    small = ["--learning-starts", "2", "--batch-size", "2", "--eval-episodes", "4", "--overlap-learning"]
+    assert main(["train", *env_args, "--timesteps", "600", *small, "--output", str(run)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["n_updates"] > 0 and summary["overlap_learning"] and summary["settings"]["n_envs"] == 2
+    assert 0 <= summary["trained_win_rate"] <= 1 and 0 <= summary["untrained_win_rate"] <= 1
+    assert "successes" in np.load(run / "evaluations.npz")
+    assert summary["gif"] and (run / summary["gif"]).stat().st_size > 0
+    assert re.search(r"trained return .* win rate \d+\.\d%", capfd.readouterr().out)
+    assert main(["evaluate", str(run / "model.zip"), *env_args, "--episodes", "4"]) == 0
+    assert re.search(r"win rate \d+\.\d% \(4 episodes\)$", capfd.readouterr().out.strip())
+    assert main(["record", str(run / "model.zip"), *env_args, "--output", str(tmp_path / "videos")]) == 0
+    assert list((tmp_path / "videos").glob("model_episode0_return*.gif"))
+
+
+def test_evaluate_team_counts_the_wins_of_the_episodes_it_evaluates(env):
+    from sb3_emix.evaluation import evaluate_team
+
+    model = EMIX("MlpPolicy", env, seed=0, **SMALL)
+    result = evaluate_team(model, env, 6, seed=0)
+    assert result.n_episodes == 6 and result.win_rate is not None and 0 <= result.win_rate <= 1
+    assert evaluate_team(model, env, 6, seed=0) == result  # the same episodes again
