@@ -9,7 +9,7 @@ imports ``sb3_emix`` from there (simple_spread N=3; learner = median of 25 gradi
 episodes, for EMIX's default reading, its "frozen" and "scaled" readings where the commit has
 them, TwinQMIX and QMIX, with the page faults and system time per step; acting = median of
 3 x 2500 steps with learning off; memory = peak RSS after 25k steps of rware tiny-2ag with
-training). This produced the before/after tables of ``docs/benchmarks.md``; the load averages
+training). This produced the before/after tables of ``docs/changelog.md``; the load averages
 before and after are printed with them.
 """
 

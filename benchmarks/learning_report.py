@@ -70,6 +70,8 @@ def collect_rows(out_dir: Path, tasks: Sequence[str], methods: Sequence[str], se
     :param seeds: seeds
     :return: the rows, run after run
     """
+    if not (out_dir / "runs").is_dir() and (out_dir / "learning.csv").is_file():
+        return read_combined_csv(out_dir / "learning.csv", tasks, methods, seeds)
     rows = []
     for task in tasks:
         for method in methods:
@@ -78,6 +80,22 @@ def collect_rows(out_dir: Path, tasks: Sequence[str], methods: Sequence[str], se
                 if path.exists():
                     rows.extend(read_run_csv(path))
     return rows
+
+
+def read_combined_csv(path: Path, tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int]) -> list[dict]:
+    """
+    The rows of ``tasks`` x ``methods`` x ``seeds`` in a combined ``learning.csv``: a committed
+    study keeps that file alone, without its per-run CSVs.
+
+    :param path: the combined CSV (:func:`write_combined_csv`)
+    :param tasks: preset names
+    :param methods: method names
+    :param seeds: seeds
+    :return: the rows, run after run, in the order :func:`collect_rows` gives them
+    """
+    rows = [r for r in read_run_csv(path) if r["task"] in tasks and r["method"] in methods and r["seed"] in seeds]
+    # sorted() is stable: each run's rows keep their order in the file
+    return sorted(rows, key=lambda r: (tasks.index(r["task"]), methods.index(r["method"]), seeds.index(r["seed"])))
 
 
 def write_combined_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
@@ -470,7 +488,8 @@ def write_reports(
     baseline: str | None = None,
 ) -> bool:
     """
-    Write ``learning.csv``, the plots and ``results.md`` from the complete per-run CSVs in ``out_dir``.
+    Write ``learning.csv``, the plots and ``results.md`` from the complete per-run CSVs in ``out_dir``
+    (from its ``learning.csv`` where it has no ``runs/`` folder; that file is then left as it is).
 
     :param out_dir: the benchmark's output folder
     :param tasks: preset names
@@ -484,7 +503,8 @@ def write_reports(
     if not rows:
         print(f"No complete runs in {out_dir} for these tasks, methods and seeds.")
         return False
-    write_combined_csv(rows, out_dir / "learning.csv")
+    if (out_dir / "runs").is_dir():  # without runs/, learning.csv is the source: leave it whole
+        write_combined_csv(rows, out_dir / "learning.csv")
     plot_results(rows, out_dir, tasks, methods)
     commands_path = out_dir / "commands.txt"
     commands = commands_path.read_text().splitlines() if commands_path.exists() else []
