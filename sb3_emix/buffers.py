@@ -135,13 +135,6 @@ class EpisodeReplayBuffer(ReplayBuffer):
         # Episodes in progress belong to the env's current episodes, which a load does not restore.
         return {**self.__dict__, "_in_progress": None}
 
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        # Buffers pickled by sb3_emix 0.1 stored the action masks under "avail".
-        for table in (state.get("storage", {}), state.get("specs", {})):
-            if "avail" in table:
-                table["action_mask"] = table.pop("avail")
-        self.__dict__.update({"_in_progress": None, "rng": np.random.default_rng(), **state})
-
     @property
     def max_steps(self) -> int:
         """Transitions per stored episode row (the longest episode seen so far)."""

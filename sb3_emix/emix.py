@@ -19,18 +19,18 @@ from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, 
 from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_emix.agents import RNNAgent
 from sb3_emix.arguments import check_arguments
 from sb3_emix.buffers import EpisodeBatch, EpisodeReplayBuffer
 from sb3_emix.learner import OverlapLearning
 from sb3_emix.loss import LossSettings, emix_loss, gradient_steps
-from sb3_emix.policies import EMIXPolicy, RNNAgent
+from sb3_emix.policies import EMIXPolicy
 from sb3_emix.save_util import (
+    check_reading_supported,
     check_structure_unchanged,
-    load_retired_reading_as,
     other_env_error,
     read_saved_data,
     saved_team_settings,
-    without_retired_state,
 )
 from sb3_emix.utils import atomic_save, deferred_interrupt, derived_seed, reuse_freed_memory
 from sb3_emix.vec_env import as_team_vec_env, check_team_observation, team_env_settings
@@ -636,9 +636,6 @@ class EMIX(OffPolicyAlgorithm):
         :param device: where to put them
         """
         self._sync_learner(take_optimizer=True)
-        retired = without_retired_state(load_path_or_dict) if isinstance(load_path_or_dict, dict) else None
-        if retired is not None:  # a checkpoint of a retired reading, loaded as EMIX.load says
-            load_path_or_dict, exact_match = retired, False
         super().set_parameters(load_path_or_dict, exact_match, device)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
@@ -718,7 +715,7 @@ class EMIX(OffPolicyAlgorithm):
         :return: the model
         """
         data = read_saved_data(path, custom_objects)
-        custom_objects = load_retired_reading_as(data, kwargs, custom_objects, path)
+        check_reading_supported(data, path)
         check_structure_unchanged(data, kwargs, path)
         # Env settings, not the model's: they shape the team env only.
         team = saved_team_settings(data, kwargs)

@@ -1,10 +1,10 @@
 """The learner process of ``overlap_learning``: gradient steps on a second core, beside the env.
 
-A thread was not enough (docs/benchmarks.md, "Overlapped learning"): the learner's thousand small torch ops
-per step need the GIL between kernels, and so does the pure-Python env, so they took turns. A
-process has its own interpreter. The policy's parameters and buffers live in shared memory, so
-both processes see one copy of the weights: the learner receives each round's batches (drawn in
-the main process, in order) and sends back only its logs.
+A thread is not enough: the learner's many small torch ops per step need the GIL between kernels,
+and so does the pure-Python env, so they would take turns. A process has its own interpreter.
+The policy's parameters and buffers live in shared memory, so both processes see one copy of
+the weights: the learner receives each round's batches (drawn in the main process, in order)
+and sends back only its logs.
 
 The optimizer's state is in one place at a time. It goes to the learner with the first round
 after the main process last had it, and comes back before the main process reads or changes it
@@ -24,9 +24,10 @@ import numpy as np
 import torch as th
 import torch.multiprocessing as mp
 
+from sb3_emix.agents import RNNAgent
 from sb3_emix.buffers import EpisodeBatch
 from sb3_emix.loss import LossSettings, gradient_steps
-from sb3_emix.policies import EMIXPolicy, RNNAgent
+from sb3_emix.policies import EMIXPolicy
 from sb3_emix.utils import reuse_freed_memory
 
 

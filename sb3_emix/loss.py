@@ -14,7 +14,7 @@ from typing import NamedTuple
 import torch as th
 
 from sb3_emix.buffers import EpisodeBatch
-from sb3_emix.policies import EMIXPolicy, RunningMoments
+from sb3_emix.policies import EMIXPolicy
 from sb3_emix.utils import deferred_interrupt
 
 # Agent-steps (episodes x (T+1) x N) per backward pass: bounds the learner's activation memory.
@@ -38,34 +38,14 @@ class LossSettings(NamedTuple):
 
 def observation_std(obs: th.Tensor) -> th.Tensor:
     """
-    The std (correction 0) within each agent's observation; written out, as ``Tensor.std`` over
-    a last dimension this short takes several times longer.
+    The std (correction 0) within each agent's observation; written out, as ``Tensor.std`` is
+    slow over a last dimension this short.
 
     :param obs: [..., O] observations
     :return: [...] their stds
     """
     centred = obs - obs.mean(-1, keepdim=True)
     return centred.square().mean(-1).sqrt()
-
-
-def scale_samples(batch: EpisodeBatch, q: th.Tensor, sigma: th.Tensor) -> dict[str, tuple[th.Tensor, th.Tensor]]:
-    """
-    What each input statistic of the ``scaled`` reading averages, with the samples' weights.
-
-    :param batch: sampled episodes
-    :param q: [B, T, N] the target agent's Q-values of the actions taken
-    :param sigma: [B, T+1, N] observation stds
-    :return: for ``reward``, ``state``, ``q`` and ``sigma`` of :class:`~sb3_emix.policies.SurpriseScale`:
-        the samples and their weights (real steps; alive agents of real steps)
-    """
-    t = batch.rewards.shape[1]
-    agent_steps = batch.mask.unsqueeze(-1) * batch.alive[:, :t]  # [B, T, N]
-    return {
-        "reward": (batch.rewards, batch.mask),
-        "state": (batch.state[:, :t], batch.mask),
-        "q": (q, agent_steps),
-        "sigma": (sigma[:, :t], agent_steps),
-    }
 
 
 def surprise_term(
@@ -85,7 +65,7 @@ def surprise_term(
 
     ``frozen``: ``beta * E`` on the raw inputs. ``scaled``: the inputs standardised by running
     statistics and ``beta * rho_r * clip((E - mu_E) / sigma_E, -c, c)``; this batch updates the
-    statistics first (:class:`~sb3_emix.policies.SurpriseScale`), unless the caller already did.
+    statistics first (:class:`~sb3_emix.surprise.SurpriseScale`), unless the caller already did.
 
     :param policy: the policy (its surprise mixer, and its running statistics for ``scaled``)
     :param batch: sampled episodes
@@ -96,23 +76,20 @@ def surprise_term(
         the chunks of a batch whose statistics :func:`update_scale_over_chunks` updated)
     :return: E and the term, each [B, T], both 0 at true terminals
     """
-    alive = batch.alive
     sigma = observation_std(batch.obs)  # [B, T+1, N]
-    state = batch.state
+    state = batch.state  # [B, T+1, S]
     scale = policy.surprise_scale
     if scale is not None:
         if update_statistics:
-            for name, (samples, weight) in scale_samples(batch, q, sigma).items():
-                getattr(scale, name).update(samples, weight)
-        state, sigma = scale.state.standardise(state), scale.sigma.standardise(sigma)
-        q, q_next = scale.q.standardise(q), scale.q.standardise(q_next)
-    lse, lse_next = policy.surprise_mixer.energy_pair(state, sigma, alive, q, q_next)
+            scale.observe([batch], [q], [sigma])
+        state, sigma, q, q_next = scale.standardise_inputs(state, sigma, q, q_next)
+    lse, lse_next = policy.surprise_mixer.energy_pair(state, sigma, batch.alive, q, q_next)  # [B, T] each
     non_terminal = 1.0 - batch.terminated  # [B, T]
     energy = (lse_next - lse) * non_terminal
     if scale is None:
         return energy, beta * energy
     if update_statistics:
-        scale.energy.update(energy, batch.mask * non_terminal)
+        scale.observe_energy([batch], [energy])
     return energy, scale.term(energy, beta) * non_terminal
 
 
@@ -121,22 +98,16 @@ def update_scale_over_chunks(policy: EMIXPolicy, chunks: list[EpisodeBatch]) -> 
     """
     Update the ``scaled`` statistics once with a whole batch that goes through the loss in
     chunks, as :func:`surprise_term` would with the whole batch: the inputs' statistics from
-    every chunk's samples together, then the energy's from every chunk's energy under them.
+    every chunk together, then the energy's from every chunk's energy under them.
 
     :param policy: the policy (``surprise_update="scaled"``)
     :param chunks: the batch's chunks (:meth:`~sb3_emix.buffers.EpisodeBatch.chunks`)
     """
     scale = policy.surprise_scale
     chosen = [agent_q_values(policy, chunk) for chunk in chunks]
-    samples = [scale_samples(chunk, q.target, observation_std(chunk.obs)) for chunk, q in zip(chunks, chosen)]
-    for name in samples[0]:
-        parts = [RunningMoments.moments(*chunk_samples[name]) for chunk_samples in samples]
-        getattr(scale, name).update_with(RunningMoments.combine(parts))
+    scale.observe(chunks, [q.target for q in chosen], [observation_std(chunk.obs) for chunk in chunks])
     energies = [surprise_term(policy, chunk, q.target, q.next, 0.0, False)[0] for chunk, q in zip(chunks, chosen)]
-    parts = [
-        RunningMoments.moments(energy, chunk.mask * (1.0 - chunk.terminated)) for energy, chunk in zip(energies, chunks)
-    ]
-    scale.energy.update_with(RunningMoments.combine(parts))
+    scale.observe_energy(chunks, energies)
 
 
 class ChosenQ(NamedTuple):
@@ -253,7 +224,7 @@ def gradient_steps(
     for batch in batches:
         # A step that does not reach the optimizer (refused, or any exception or Ctrl-C before
         # it) leaves the model as it was, the scaled reading's statistics included.
-        saved = None if scale is None else [buffer.clone() for buffer in scale.buffers()]
+        saved = None if scale is None else scale.snapshot()
         try:
             policy.optimizer.zero_grad(set_to_none=True)
             n_real = batch.mask.sum()
@@ -280,9 +251,7 @@ def gradient_steps(
                 on_update()
         except BaseException:
             if saved is not None:
-                with th.no_grad():
-                    for buffer, value in zip(scale.buffers(), saved):
-                        buffer.copy_(value)
+                scale.restore(saved)
             raise
         logs.append({**values, "grad_norm": float(grad_norm)})
     return logs

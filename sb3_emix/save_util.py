@@ -1,9 +1,9 @@
 """Reading EMIX checkpoints: what a saved model holds, what a load may change, and clear errors.
 
 SB3's ``save_util`` does the zip format; this module holds what EMIX adds on top (as SB3 keeps
-its checks out of ``DQN``): the error for a corrupt or missing file, checkpoints of readings of
-the surprise term that were retired, settings that shape the networks, and team settings saved
-by older versions.
+its checks out of ``DQN``): the error for a corrupt or missing file, for a reading of the
+surprise term that is no longer supported, for settings that shape the networks, and the saved
+team settings.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import Any
 
 from stable_baselines3.common.save_util import load_from_zip_file
 
-from sb3_emix.policies import LOADABLE_AS, REMOVED_SURPRISE_UPDATES, removed_reading_message
+from sb3_emix.surprise import REMOVED_SURPRISE_UPDATES, removed_reading_message
 from sb3_emix.vec_env import TEAM_SETTINGS, describe_team_space
 
 CheckpointPath = str | pathlib.Path | io.BufferedIOBase
@@ -48,46 +48,16 @@ def read_saved_data(path: CheckpointPath, custom_objects: dict[str, Any] | None)
     return data
 
 
-def load_retired_reading_as(
-    data: dict[str, Any], kwargs: dict[str, Any], custom_objects: dict[str, Any] | None, path: CheckpointPath
-) -> dict[str, Any] | None:
+def check_reading_supported(data: dict[str, Any], path: CheckpointPath) -> None:
     """
-    Refuse a checkpoint of a retired reading of the surprise term, unless ``kwargs`` names the
-    reading it can be loaded as (which is then taken out of ``kwargs``).
+    Refuse a checkpoint saved with a reading of the surprise term that is no longer supported.
 
     :param data: the checkpoint's saved attributes
-    :param kwargs: the keyword arguments given to ``load`` (``surprise_update`` is removed when used)
-    :param custom_objects: the ``custom_objects`` given to ``load``
     :param path: the checkpoint, for the message
-    :return: the ``custom_objects`` to load with: the given ones, or with the policy built as the
-        reading loaded as (``EMIX.set_parameters`` then drops the retired reading's extra state)
     """
-    saved_reading = (data.get("policy_kwargs") or {}).get("surprise_update")
-    if saved_reading not in REMOVED_SURPRISE_UPDATES:
-        return custom_objects
-    load_as = LOADABLE_AS.get(saved_reading)
-    if load_as is None or kwargs.get("surprise_update") != load_as:
-        message = removed_reading_message(saved_reading, loading=True)
-        raise ValueError(f"{path}: {message} The file was not changed.")
-    kwargs.pop("surprise_update")
-    return {**(custom_objects or {}), "policy_kwargs": {**data["policy_kwargs"], "surprise_update": load_as}}
-
-
-def without_retired_state(params: dict[str, Any]) -> dict[str, Any] | None:
-    """
-    The parameters of a checkpoint of the retired ``detached`` reading, loaded as ``frozen``
-    (:func:`load_retired_reading_as`): its target surprise mixer goes, and so does its optimizer
-    state, whose parameter groups held the surprise mixer too.
-
-    :param params: the state dicts given to ``set_parameters``, by object name
-    :return: what to load instead (not every object: load it with ``exact_match=False``), or
-        ``None`` when ``params`` hold no retired state
-    """
-    policy_state = params.get("policy", {})
-    retired = [key for key in policy_state if key.startswith("surprise_mixer_target.")]
-    if not retired:
-        return None
-    return {"policy": {k: v for k, v in policy_state.items() if k not in retired}}
+    reading = (data.get("policy_kwargs") or {}).get("surprise_update")
+    if reading in REMOVED_SURPRISE_UPDATES:
+        raise ValueError(f"Cannot load {path}: {removed_reading_message(reading)}.")
 
 
 def check_structure_unchanged(data: dict[str, Any], kwargs: dict[str, Any], path: CheckpointPath) -> None:
@@ -114,15 +84,13 @@ def check_structure_unchanged(data: dict[str, Any], kwargs: dict[str, Any], path
 
 def saved_team_settings(data: dict[str, Any], kwargs: dict[str, Any]) -> dict[str, Any]:
     """
-    The team settings to rebuild a checkpoint's team env with: those saved (sb3_emix 0.1 kept them
-    as model attributes, later versions in ``_team_env_settings``), overridden by ``kwargs``.
+    The team settings to rebuild a checkpoint's team env with: those saved, overridden by ``kwargs``.
 
     :param data: the checkpoint's saved attributes
     :param kwargs: the keyword arguments given to ``load`` (the team settings are taken out)
     :return: keyword arguments of :func:`~sb3_emix.make_team_vec_env`
     """
-    team = {k: data[k] for k in TEAM_SETTINGS if k in data}
-    team.update(data.get("_team_env_settings", {}))
+    team = dict(data.get("_team_env_settings", {}))
     team.update({k: kwargs.pop(k) for k in TEAM_SETTINGS if k in kwargs})
     return team
 

@@ -51,12 +51,12 @@ def reuse_freed_memory() -> bool:
     A gradient step allocates and frees the same megabyte-sized tensors every time; with glibc's
     defaults each of them comes back as new pages: on a 2-core VM, about 4,800 page faults and
     15 ms of system time per EMIX step of 32 episodes, and next to none after this call
-    (docs/benchmarks.md). The price is that the process's resident memory stays at its
+    (docs/performance.md). The price is that the process's resident memory stays at its
     peak. It is process-wide and lasts for the life of the process; :meth:`EMIX.learn` calls it
     on the CPU, and the learner process of ``overlap_learning`` at its start. Calls after the
     first do nothing. Settings the environment gives glibc's malloc win: with any ``MALLOC_*_``
     variable or a ``glibc.malloc`` tunable set (``MALLOC_MMAP_THRESHOLD_=131072`` keeps the
-    memory of long-episode runs low, docs/benchmarks.md) nothing is changed.
+    memory of long-episode runs low, docs/performance.md) nothing is changed.
 
     :return: whether the setting is in force (``False`` where the C library is not glibc, or the
         environment sets malloc's behaviour)

@@ -3,9 +3,10 @@
     python tests/breaks.py            # every break; exit status 1 if one goes unnoticed
     python tests/breaks.py terminal   # only the breaks whose name contains "terminal"
 
-Each break is a textual change to ``sb3_emix/loss.py``, ``policies.py``, ``emix.py`` or ``buffers.py`` in a copy of
-the repository (the working tree is never touched, so runs in progress are not disturbed). A
-break is *caught* when one of :data:`TESTS` fails against the broken copy.
+Each break is a textual change to one file of ``sb3_emix/`` (the loss, the networks, the policy,
+the algorithm, the buffer) in a copy of the repository (the working tree is never touched, so
+runs in progress are not disturbed). A break is *caught* when one of :data:`TESTS` fails against
+the broken copy.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ TESTS = [
     "tests/test_energy_sources.py",
 ]
 LOSS, POLICIES, EMIX = "sb3_emix/loss.py", "sb3_emix/policies.py", "sb3_emix/emix.py"
-BUFFERS = "sb3_emix/buffers.py"
+AGENTS, SURPRISE, BUFFERS = "sb3_emix/agents.py", "sb3_emix/surprise.py", "sb3_emix/buffers.py"
 # (name, file, [(original text, its broken replacement), ...])
 BREAKS = [
     ("min -> max over target mixers", LOSS, [(".min(0).values", ".max(0).values")]),
@@ -41,14 +42,14 @@ BREAKS = [
     ("q for q_next in the target mixers", LOSS,
      [("mixer_targets(chosen.next,", "mixer_targets(chosen.taken.detach(),")]),
     ("q for q_next in the energies", LOSS,
-     [("energy_pair(state, sigma, alive, q, q_next)", "energy_pair(state, sigma, alive, q, q)")]),
+     [("energy_pair(state, sigma, batch.alive, q, q_next)", "energy_pair(state, sigma, batch.alive, q, q)")]),
     ("padding mask dropped", LOSS, [("td = (q_tot - target) * mask", "td = q_tot - target")]),
     ("next action from step t, not t+1", LOSS, [("a_next = q_all[:, 1:]", "a_next = q_all[:, :t]")]),
     # The scaled reading.
-    ("rho_r dropped", POLICIES, [("return beta * self.reward.rms() * ((energy", "return beta * ((energy")]),
-    ("clip removed", POLICIES, [(".clamp(-self.CLIP, self.CLIP)", "")]),
-    ("energy std floor removed", POLICIES, [(".clamp(min=self.ENERGY_STD_FLOOR)", "")]),
-    ("E not centred (scaled)", POLICIES, [("((energy - self.energy.mean) / sigma_e)", "(energy / sigma_e)")]),
+    ("rho_r dropped", SURPRISE, [("return beta * self.reward.rms() * ((energy", "return beta * ((energy")]),
+    ("clip removed", SURPRISE, [(".clamp(-self.CLIP, self.CLIP)", "")]),
+    ("energy std floor removed", SURPRISE, [(".clamp(min=self.ENERGY_STD_FLOOR)", "")]),
+    ("E not centred (scaled)", SURPRISE, [("((energy - self.energy.mean) / sigma_e)", "(energy / sigma_e)")]),
     # What E measures: one network, no term at terminals.
     ("E from two networks (online q at s, target q_next at s')", LOSS,
      [("surprise_term(policy, batch, chosen.target, chosen.next,",
@@ -56,28 +57,28 @@ BREAKS = [
     ("E kept at true terminals", LOSS, [("energy = (lse_next - lse) * non_terminal", "energy = lse_next - lse")]),
     ("scaled term kept at true terminals", LOSS,
      [("return energy, scale.term(energy, beta) * non_terminal", "return energy, scale.term(energy, beta)")]),
-    ("energy statistics fed terminal steps", LOSS,
-     [("scale.energy.update(energy, batch.mask * non_terminal)", "scale.energy.update(energy, batch.mask)")]),
+    ("energy statistics fed terminal steps", SURPRISE,
+     [("RunningMoments.moments(e, chunk.mask * (1.0 - chunk.terminated))", "RunningMoments.moments(e, chunk.mask)")]),
     ("statistics restored only on a refused step, not on any exception", LOSS,
      [("        except BaseException:\n            if saved is not None:",
        "        except FloatingPointError:\n            if saved is not None:")]),
-    ("inputs not standardised", LOSS,
-     [("state, sigma = scale.state.standardise(state), scale.sigma.standardise(sigma)", "pass")]),
-    ("running statistics left out of the checkpoint", POLICIES,
+    ("inputs not standardised", SURPRISE,
+     [("state, sigma = self.state.standardise(state), self.sigma.standardise(sigma)", "pass")]),
+    ("running statistics left out of the checkpoint", SURPRISE,
      [('th.zeros(shape))', 'th.zeros(shape), persistent=False)'),
       ('th.ones(shape))', 'th.ones(shape), persistent=False)'),
       ('th.zeros(()))', 'th.zeros(()), persistent=False)')]),
-    ("chunks' moments combined without their between-chunk spread", POLICIES,
+    ("chunks' moments combined without their between-chunk spread", SURPRISE,
      [(" + delta**2 * total * other_total / both**2", "")]),
-    ("running statistics never forget (rate ignored)", POLICIES,
+    ("running statistics never forget (rate ignored)", SURPRISE,
      [("k = th.clamp(1.0 / self.count, min=self.rate)", "k = 1.0 / self.count")]),
     ("surprise mixer handed to the optimizer", POLICIES,
      [("for module in (self.agent, self.mixer) for p", "for module in (self.agent, self.mixer, self.surprise_mixer)"
        " if module is not None for p")]),
     # The surprise mixer's fused first layer.
-    ("surprise mixer: sigma weighting the intercept row", POLICIES,
+    ("surprise mixer: sigma weighting the intercept row", SURPRISE,
      [("th.stack([one, sigma, one, q, one], -1)", "th.stack([one, one, sigma, q, one], -1)")]),
-    ("surprise mixer: the q rows off by one", POLICIES,
+    ("surprise mixer: the q rows off by one", SURPRISE,
      [("rows += [q_rows, q_rows + len(q_tables[0])]", "rows += [q_rows + 1, q_rows + 1 + len(q_tables[0])]")]),
     # Outside the loss.
     ("target agent copy in update_targets a no-op", POLICIES,
@@ -91,9 +92,9 @@ BREAKS = [
      [("clip_grad_norm_(policy.online_parameters, settings.max_grad_norm)",
        "clip_grad_norm_(policy.online_parameters, float('inf'))")]),
     # Acting in numpy (AgentSnapshot).
-    ("numpy acting: reset and update gates swapped", POLICIES,
+    ("numpy acting: reset and update gates swapped", AGENTS,
      [("reset_update[:, :size] * gates_h", "reset_update[:, size:] * gates_h")]),
-    ("numpy acting: the previous action's row off by one", POLICIES,
+    ("numpy acting: the previous action's row off by one", AGENTS,
      [("self.action_rows[prev_actions.numpy().reshape(e * n) + 1]",
        "self.action_rows[prev_actions.numpy().reshape(e * n)]")]),
     ("acting: masked actions allowed", POLICIES,

@@ -10,8 +10,10 @@ import torch as th
 from conftest import toy_model
 from toy_env import ToyEnv
 
+from sb3_emix.agents import AgentSnapshot
 from sb3_emix.buffers import EpisodeBatch
-from sb3_emix.policies import AgentSnapshot, QMixer, SurpriseMixer
+from sb3_emix.mixers import QMixer
+from sb3_emix.surprise import SurpriseMixer
 
 
 def collected(model, steps: int = 120) -> EpisodeBatch:
@@ -288,7 +290,7 @@ def test_truncation_bootstraps_and_termination_does_not():
 def test_scalar_branch_tables_match_the_dense_layers_and_their_gradients():
     from torch import nn
 
-    from sb3_emix.policies import scalar_relu_tables
+    from sb3_emix.surprise import scalar_relu_tables
 
     th.manual_seed(0)
     layer, weight = nn.Linear(1, 64), th.randn(32, 64, requires_grad=True)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-import torch as th
 from conftest import toy_model
 from toy_env import ToyEnv
 
@@ -63,56 +62,27 @@ def test_team_settings_given_beside_a_team_vec_env_must_match_it():
 
 
 @pytest.mark.parametrize("reading", ["joint", "potential", "detached"])
-def test_a_removed_reading_is_refused_with_its_reason(reading):
-    from sb3_emix.policies import REMOVED_SURPRISE_UPDATES
-
-    with pytest.raises(ValueError, match=f"surprise_update='{reading}' was removed: ") as error:
+def test_a_retired_reading_is_refused_in_one_line_naming_it(reading):
+    with pytest.raises(ValueError, match=f"surprise_update='{reading}' is no longer supported") as error:
         toy_model(surprise_update=reading)
-    assert REMOVED_SURPRISE_UPDATES[reading] in str(error.value)
+    assert "\n" not in str(error.value)
 
 
-def retired_checkpoint(tmp_path, reading: str):
-    """A checkpoint as sb3_emix saved it under a trained reading: a target surprise mixer, and an
-    optimizer over the surprise mixer too."""
+@pytest.mark.parametrize("reading", ["joint", "potential", "detached"])
+@pytest.mark.parametrize("override", [{}, {"surprise_update": "frozen"}])
+def test_a_checkpoint_of_a_retired_reading_is_refused_in_one_line_naming_it(tmp_path, reading, override):
     from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 
     model = toy_model(beta=0.1)
     model.save(tmp_path / "m.zip")
     data, params, _ = load_from_zip_file(tmp_path / "m.zip")
     data["policy_kwargs"]["surprise_update"] = reading
-    with th.no_grad():
-        for p in model.policy.surprise_mixer.parameters():
-            p.add_(0.5)  # trained: it differs from any fresh initialisation
+    # The retired readings kept a target surprise mixer.
     surprise = model.policy.surprise_mixer.state_dict()
-    params["policy"].update({f"surprise_mixer.{k}": v for k, v in surprise.items()})
     params["policy"].update({f"surprise_mixer_target.{k}": v.clone() for k, v in surprise.items()})
-    trained = [*model.policy.online_parameters, *model.policy.surprise_mixer.parameters()]
-    optimizer = th.optim.RMSprop(trained, lr=5e-4)
-    sum(p.sum() for p in trained).backward()
-    optimizer.step()
-    params["policy.optimizer"] = optimizer.state_dict()
     save_to_zip_file(tmp_path / "old.zip", data=data, params=params)
-    return tmp_path / "old.zip", surprise
-
-
-@pytest.mark.parametrize("reading", ["joint", "detached"])
-def test_a_checkpoint_of_a_removed_reading_says_why_and_how_to_load_it(tmp_path, reading):
-    path, _ = retired_checkpoint(tmp_path, reading)
-    before = path.read_bytes()
-    advice = "pass surprise_update='frozen' to EMIX.load" if reading == "detached" else "cannot be loaded"
-    with pytest.raises(ValueError, match=f"was removed.*{advice}"):
-        EMIX.load(path)
-    assert path.read_bytes() == before
-    with pytest.raises(ValueError, match="was removed"):
-        EMIX.load(path, surprise_update="scaled")
-
-
-def test_a_detached_checkpoint_loads_as_frozen_with_its_trained_surprise_mixer_fixed(tmp_path):
-    path, surprise = retired_checkpoint(tmp_path, "detached")
-    model = EMIX.load(path, env=ToyEnv(), surprise_update="frozen", device="cpu")
-    assert model.surprise_update == "frozen"
-    for key, value in model.policy.surprise_mixer.state_dict().items():
-        assert th.equal(value, surprise[key]), key
-    model.learn(60)
-    for key, value in model.policy.surprise_mixer.state_dict().items():
-        assert th.equal(value, surprise[key]), key
+    before = (tmp_path / "old.zip").read_bytes()
+    with pytest.raises(ValueError, match=f"old.zip: surprise_update='{reading}' is no longer supported") as error:
+        EMIX.load(tmp_path / "old.zip", env=ToyEnv(), **override)
+    assert "\n" not in str(error.value)
+    assert (tmp_path / "old.zip").read_bytes() == before

@@ -444,18 +444,3 @@ def test_set_env_then_continue_resets_the_env_once():
     model.set_env(env)
     model.learn(12, reset_num_timesteps=False)
     assert len(resets) == 1 and model.num_timesteps == 42
-
-
-def test_a_replay_buffer_pickled_with_the_old_avail_key_still_loads(tmp_path):
-    import pickle
-
-    model = toy_model(ToyEnv(masks=True))
-    model.learn(60)
-    state = pickle.loads(pickle.dumps(model.replay_buffer)).__dict__
-    # sb3_emix 0.1 called the action masks "avail" in storage and specs.
-    state["storage"]["avail"] = state["storage"].pop("action_mask")
-    state["specs"]["avail"] = state["specs"].pop("action_mask")
-    old = EpisodeReplayBuffer.__new__(EpisodeReplayBuffer)
-    old.__setstate__(state)
-    np.testing.assert_array_equal(old.storage["action_mask"], model.replay_buffer.storage["action_mask"])
-    assert old.sample(2).action_mask.dtype == th.bool

@@ -16,7 +16,7 @@ from toy_env import ToyEnv
 
 from sb3_emix import EMIX
 from sb3_emix.loss import surprise_term
-from sb3_emix.policies import RunningMoments, SurpriseScale
+from sb3_emix.surprise import RunningMoments, SurpriseScale
 
 
 def scaled_term(batch) -> tuple[th.Tensor, th.Tensor]:
@@ -123,3 +123,21 @@ def test_moments_of_chunks_combined_equal_the_moments_of_the_whole_batch():
     for got, want in zip(RunningMoments.combine(parts), whole):
         th.testing.assert_close(got, want)
     assert RunningMoments.combine([None, None]) is None
+
+
+def test_restoring_a_snapshot_puts_the_statistics_back_in_place():
+    model = toy_model(beta=0.1, surprise_update="scaled")
+    model.learn(60)
+    scale = model.policy.surprise_scale
+    before = {k: v.clone() for k, v in scale.state_dict().items()}
+    buffers = [buffer.data_ptr() for buffer in scale.buffers()]
+    snapshot = scale.snapshot()
+    batch = model.replay_buffer.sample(4)
+    scale.observe([batch], [batch.rewards.new_ones(batch.actions.shape)], [batch.obs.new_ones(batch.alive.shape)])
+    scale.observe_energy([batch], [batch.rewards])
+    assert not th.equal(scale.energy.mean, before["energy.mean"])
+    scale.restore(snapshot)
+    for key, value in scale.state_dict().items():
+        assert th.equal(value, before[key]), key
+    # In place: a copy in shared memory (the learner process's) sees the restored values.
+    assert [buffer.data_ptr() for buffer in scale.buffers()] == buffers
