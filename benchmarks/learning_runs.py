@@ -27,7 +27,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_emix import EMIX
 from sb3_emix.evaluation import evaluate_team
 from sb3_emix.policies import SURPRISE_UPDATES
-from sb3_emix.presets import METHODS, build_team_env, get_preset
+from sb3_emix.presets import METHODS, get_preset
+from sb3_emix.run import build_run
 from sb3_emix.utils import atomic_save
 
 DEFAULT_TASKS = ("simple_spread", "lbf-8x8-2p-2f-coop", "rware-tiny-2ag")
@@ -52,7 +53,7 @@ BENCH_METHODS: dict[str, dict[str, Any]] = {
     **{f"EMIX-{reading}": {**METHODS["EMIX"], "surprise_update": reading} for reading in SURPRISE_UPDATES},
     # The paper's beta study (0.001, 0.01, 0.1 with two target mixers; 0.01 is EMIX itself).
     **{f"EMIX-beta{beta:g}": {**METHODS["EMIX"], "beta": beta} for beta in (0.001, 0.01, 0.1)},
-    # The learning-parity check of overlap_learning (docs/benchmarks.md): the same methods, steps overlapped.
+    # The learning-parity check of overlap_learning (docs/results.md): the same methods, steps overlapped.
     **{f"{name}-overlap": {**METHODS[name], "overlap_learning": True} for name in ("EMIX", "QMIX")},
 }
 # Evaluation episodes come from seeds of their own, apart from the training env's.
@@ -265,8 +266,9 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     th.set_num_threads(1)
 
     start = time.perf_counter()
-    env = build_team_env(spec.task)
-    eval_env = build_team_env(spec.task)
+    model, env, eval_env = build_run(
+        spec.task, {}, get_preset(spec.task)["team_kwargs"], model_kwargs_for(spec.task, spec.method), spec.seed
+    )
     state_path = spec.checkpoint_dir / "state.json"
     rows: list[dict[str, Any]] = []
     elapsed = 0.0
@@ -277,9 +279,6 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         model.load_replay_buffer(saved / "replay_buffer.pkl")
         rows, elapsed = state["rows"], state["wall_time_s"]
         print(f"  {spec.label}: resumed at {model.num_timesteps:,} steps", flush=True)
-    else:
-        model_kwargs = model_kwargs_for(spec.task, spec.method)
-        model = EMIX("MlpPolicy", env, seed=spec.seed, device="cpu", verbose=0, **model_kwargs)
 
     def on_row(values: dict[str, Any]) -> None:
         # wall time counts from before the model was built: setup is part of a run's cost.

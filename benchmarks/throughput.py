@@ -39,7 +39,7 @@ from sb3_emix.buffers import EpisodeAccumulator
 from sb3_emix.presets import METHODS, SMAX_CADENCE, build_team_env
 
 TASKS = {"simple_spread": "simple_spread", "lbf": "lbf-8x8-2p-2f-coop"}
-# The committed figures (docs/benchmarks.md quotes them); only a full run replaces them.
+# The committed figures (docs/performance.md quotes them); only a full run replaces them.
 RESULTS = "benchmarks/results/throughput.json"
 SMAX_RESULTS = "benchmarks/results/throughput_smax.json"
 # SMAX's table: env copies, and the two cadences (the paper's: one gradient step per episode).
@@ -48,7 +48,7 @@ SMAX_CADENCES: dict[str, dict[str, Any]] = {
     "paper": {"train_freq": (1, "episode"), "gradient_steps": 1},
     "jaxmarl": dict(SMAX_CADENCE),
 }
-# Where an episode's wall time goes, in the order of the loop (docs/benchmarks.md defines each).
+# Where an episode's wall time goes, in the order of the loop (docs/performance.md defines each).
 PARTS = ("env", "acting", "storing", "sampling", "forward", "backward", "optimizer", "logging")
 # The breakdown's methods: QMIX as in METHODS, EMIX with EMIX's own defaults (whatever they are now).
 BREAKDOWN_METHODS: dict[str, dict[str, Any]] = {"QMIX": METHODS["QMIX"], "EMIX (defaults)": {}}
@@ -86,6 +86,8 @@ def env_only(task: str, steps: int, n_envs: int = 1, num_cpus: int = 0) -> float
     env.seed(0)
     obs = env.reset()
     rng = np.random.default_rng(0)
+    # One step first: a jitted env (SMAX) compiles its step there, which is not its speed.
+    obs, _, _, _ = env.step((rng.random(obs["action_mask"].shape) * obs["action_mask"]).argmax(-1))
     vec_steps = max(1, steps // n_envs)
     start = time.perf_counter()
     for _ in range(vec_steps):
@@ -624,7 +626,7 @@ def print_smax_table(results: dict[str, Any]) -> None:
     )
 
 
-# The two settings with speed targets (docs/benchmarks.md): EMIX with no arguments, and QMIX.
+# The two settings with speed targets (docs/changelog.md): EMIX with no arguments, and QMIX.
 TARGET_METHODS: dict[str, dict[str, Any]] = {"EMIX": {}, "QMIX": METHODS["QMIX"]}
 
 

@@ -8,12 +8,13 @@ rliable comes with the ``compare`` extra (``pip install -e ".[compare]"``).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypedDict
 
 import numpy as np
+
+from sb3_emix.run import RunSummary
 
 # Bootstrap resamples: rliable's examples use 50,000; 2,000 keeps a CLI call to seconds, and the
 # interval ends move by well under 1% of their width past that.
@@ -166,31 +167,22 @@ def scores_from_run_folders(folders: Sequence[str | Path]) -> tuple[dict[str, li
     The final greedy scores of ``sb3-emix train`` run folders, grouped by method: the win rate
     (in %) where every run has one (SMAX), the team return otherwise.
 
-    :param folders: run folders, each with the ``summary.json`` that ``sb3-emix train`` writes
+    :param folders: run folders, each with the ``summary.json`` of :class:`~sb3_emix.run.RunSummary`
+        (``sb3-emix train``'s, or a tune trial's)
     :return: ``{method: [score, ...]}``, the task's name and the metric (``"win rate (%)"`` or
         ``"team return"``)
     :raises ValueError: a folder is not a run, or the runs differ in task or budget
     """
-    summaries = []
-    for folder in folders:
-        path = Path(folder) / "summary.json"
-        try:
-            summary = json.loads(path.read_text())
-            summary["method"], float(summary["trained_return_mean"]), int(summary["timesteps"])
-        except FileNotFoundError:
-            raise ValueError(f"{folder} is not a run folder of sb3-emix train: it has no summary.json") from None
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
-            raise ValueError(f"{path} is not a summary of sb3-emix train ({error})") from None
-        summaries.append(summary)
-    tasks = {s.get("preset") or s.get("env") or "" for s in summaries}
+    summaries = [RunSummary.read(folder) for folder in folders]
+    tasks = {s.task for s in summaries}
     if len(tasks) > 1:
         raise ValueError(f"the run folders are of different tasks {sorted(tasks)}: compare one task at a time")
-    budgets = sorted({int(s["timesteps"]) for s in summaries})
+    budgets = sorted({s.timesteps for s in summaries})
     if len(budgets) > 1:
         raise ValueError(f"the run folders have different budgets {budgets} (timesteps): compare runs of one budget")
-    wins = all(s.get("trained_win_rate") is not None for s in summaries)
+    wins = all(s.trained_win_rate is not None for s in summaries)
     scores: dict[str, list[float]] = {}
     for summary in summaries:
-        value = 100 * float(summary["trained_win_rate"]) if wins else float(summary["trained_return_mean"])
-        scores.setdefault(summary["method"], []).append(value)
+        value = 100 * summary.trained_win_rate if wins else summary.trained_return_mean
+        scores.setdefault(summary.method, []).append(float(value))
     return scores, tasks.pop() if tasks else "", "win rate (%)" if wins else "team return"

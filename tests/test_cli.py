@@ -10,14 +10,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_emix import EMIX, cli
-from sb3_emix.cli import _model_settings, build_parser, main
+from sb3_emix import EMIX, commands
+from sb3_emix.cli import build_parser, main
 from sb3_emix.policies import MIXERS, VDNMixer
 from sb3_emix.presets import METHODS, PRESETS, build_team_env, get_preset, method_name
+from sb3_emix.run import model_settings
 from sb3_emix.vec_env import check_team_vec_env
 
 REPO = Path(__file__).resolve().parents[1]
@@ -115,14 +117,14 @@ def test_a_run_that_fails_before_writing_leaves_no_run_folder(tmp_path, monkeypa
     [({}, "EMIX"), (METHODS["QMIX"], "QMIX"), (METHODS["TwinQMIX"], "TwinQMIX"), (METHODS["VDN"], "VDN")],
 )
 def test_the_method_is_named_from_its_settings(settings, name):
-    assert method_name(_model_settings(settings)) == name
+    assert method_name(model_settings(settings)) == name
 
 
 def test_a_qmix_run_is_titled_and_summarised_as_qmix(tmp_path, monkeypatch):
     titles = []
-    plot = cli.plot_learning_curve
+    plot = commands.plot_learning_curve
     monkeypatch.setattr(
-        cli, "plot_learning_curve", lambda *a, title, **kw: titles.append(title) or plot(*a, title=title, **kw)
+        commands, "plot_learning_curve", lambda *a, title, **kw: titles.append(title) or plot(*a, title=title, **kw)
     )
     argv = ["train", "--preset", "climbing", "--beta", "0", "--n-target-mixers", "1", "--timesteps", "5"]
     assert main([*argv, "--eval-episodes", "1", "--output", str(tmp_path)]) == 0
@@ -137,24 +139,24 @@ def test_surprise_update_reaches_the_model_and_is_left_to_emix_when_not_given(tm
     settings = json.loads((tmp_path / "summary.json").read_text())["settings"]
     # Not given: not passed, so EMIX's own default applies (and stays its only owner).
     assert settings["model_kwargs"].get("surprise_update") == surprise_update
-    expected = surprise_update or _model_settings({})["surprise_update"]
+    expected = surprise_update or model_settings({})["surprise_update"]
     assert settings["model_settings"]["surprise_update"] == expected
     assert EMIX.load(tmp_path / "model.zip").policy.surprise_update == expected
 
 
-def test_a_retired_reading_on_the_command_line_is_refused_with_its_reason(capsys):
+def test_a_retired_reading_on_the_command_line_is_refused_naming_it(capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train", "--surprise-update", "detached"])
-    assert "surprise_update='detached' was removed: it trained the surprise mixer" in capsys.readouterr().err
+    assert "surprise_update='detached' is no longer supported" in capsys.readouterr().err
 
 
-def test_a_preset_file_with_a_retired_reading_is_refused_with_its_reason(tmp_path, capsys):
+def test_a_preset_file_with_a_retired_reading_is_refused_naming_it(tmp_path, capsys):
     preset = get_preset("climbing")
     preset["model_kwargs"]["surprise_update"] = "detached"
     (tmp_path / "old.json").write_text(json.dumps(preset))
     argv = ["train", "--preset-file", str(tmp_path / "old.json"), "--timesteps", "5", "--output", str(tmp_path / "r")]
     assert main(argv) == 2
-    assert "surprise_update='detached' was removed: it trained the surprise mixer" in capsys.readouterr().err
+    assert "surprise_update='detached' is no longer supported" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
 
 
@@ -327,8 +329,73 @@ def test_overlap_learning_off_the_cpu_is_refused_before_anything_runs(tmp_path, 
 def test_the_main_job_overlaps_learning_by_default_on_a_cpu_with_two_cores(
     tmp_path, monkeypatch, flag, cores, expected
 ):
-    monkeypatch.setattr(cli.os, "cpu_count", lambda: cores)
+    monkeypatch.setattr(commands.os, "cpu_count", lambda: cores)
     argv = ["train", "--preset", "climbing", "--timesteps", "40", "--eval-episodes", "1", "--output", str(tmp_path)]
     assert main(argv + ([flag] if flag else [])) == 0
     assert json.loads((tmp_path / "summary.json").read_text())["overlap_learning"] is expected
     assert EMIX.load(tmp_path / "model.zip").overlap_learning is expected
+
+
+def _quick_train(tmp_path, *extra):
+    argv = ["train", "--preset", "climbing", "--timesteps", "40", "--eval-episodes", "1", "--no-overlap-learning"]
+    return main([*argv, "--learning-starts", "4", "--batch-size", "4", "--no-gif", *extra])
+
+
+def test_train_names_its_folder_by_method_and_refuses_to_overwrite_an_earlier_run(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert _quick_train(tmp_path, "--method", "QMIX") == 0
+    run = tmp_path / "runs" / "qmix_climbing_seed0"
+    assert json.loads((run / "summary.json").read_text())["method"] == "QMIX"
+    before = (run / "model.zip").read_bytes()
+    capsys.readouterr()
+    assert _quick_train(tmp_path, "--method", "QMIX") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds an earlier run: pass --overwrite to replace it, --resume" in err
+    assert (run / "model.zip").read_bytes() == before  # nothing touched
+    assert _quick_train(tmp_path) == 0 and (tmp_path / "runs" / "emix_climbing_seed0" / "model.zip").exists()
+    (run / "policy_episode0_return5.00.gif").write_bytes(b"old")
+    assert _quick_train(tmp_path, "--method", "QMIX", "--overwrite", "--seed", "0") == 0
+    assert not (run / "policy_episode0_return5.00.gif").exists()  # the old run's GIF went with it
+
+
+def test_train_resume_continues_the_run_from_its_model_and_buffer(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert _quick_train(tmp_path, "--output", str(run)) == 0
+    first = json.loads((run / "summary.json").read_text())
+    model = EMIX.load(run / "model.zip")
+    assert model.num_timesteps == 40
+    assert _quick_train(tmp_path, "--output", str(run), "--resume", "--timesteps", "80") == 0
+    resumed = json.loads((run / "summary.json").read_text())
+    assert "Resumed" in capsys.readouterr().out
+    assert EMIX.load(run / "model.zip").num_timesteps == 80 and resumed["timesteps"] == 80
+    assert resumed["n_updates"] > first["n_updates"]
+    assert resumed["untrained_return_mean"] == first["untrained_return_mean"]
+    evaluations = np.load(run / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == sorted(evaluations["timesteps"]) and evaluations["timesteps"][-1] == 80
+    steps = [
+        int(r["time/total_timesteps"])
+        for r in csv.DictReader((run / "progress.csv").open())
+        if r.get("time/total_timesteps")
+    ]
+    assert steps == sorted(steps) and steps[0] <= 40 < steps[-1]
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--resume"], "holds no model.zip to continue"),
+        (["--resume", "--overwrite"], "give --overwrite or --resume, not both"),
+    ],
+)
+def test_train_resume_and_overwrite_mistakes_get_one_line(tmp_path, capsys, extra, message):
+    assert _quick_train(tmp_path, "--output", str(tmp_path / "none"), *extra) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err
+
+
+def test_train_into_a_file_gets_one_line(tmp_path, capsys):
+    target = tmp_path / "a_file"
+    target.write_text("x")
+    assert _quick_train(tmp_path, "--output", str(target)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is a file, not a folder" in err and target.read_text() == "x"

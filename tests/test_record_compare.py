@@ -71,6 +71,7 @@ def run_folder(tmp_path, name: str, method: str, value: float, preset: str = "cl
     folder = tmp_path / name
     folder.mkdir()
     summary = {"method": method, "trained_return_mean": value, "preset": preset, "timesteps": 5000, **extra}
+    summary.update(env="sb3_emix.envs:climbing_game", seed=0, trained_return_std=0.0, n_updates=1)
     (folder / "summary.json").write_text(json.dumps(summary))
     return folder
 

@@ -574,3 +574,23 @@ def test_tune_trials_take_their_gradient_steps_in_a_learner_process_where_each_h
         assert [t.user_attrs["overlap_learning"] for t in finished(study)] == [overlapped] * len(finished(study))
     # Each trial's learner process ends with its trial.
     assert not [p for p in multiprocessing.active_children() if p.is_alive()]
+
+
+def test_each_complete_trial_writes_a_run_summary_that_compare_reads(tmp_path):
+    from sb3_emix.compare import scores_from_run_folders
+    from sb3_emix.run import RunSummary
+
+    study = optimize("climbing", n_trials=2, output=tmp_path, study_name="summaries", seed=3, **TINY_KWARGS)
+    complete = [t for t in finished(study) if t.state == TrialState.COMPLETE]
+    folders = sorted((tmp_path / "trials").iterdir())
+    assert [f.name for f in folders] == [str(t.number) for t in complete] and complete
+    summaries = [RunSummary.read(folder) for folder in folders]
+    for summary, trial in zip(summaries, complete):
+        assert summary.trained_return_mean == pytest.approx(trial.value)
+        assert summary.method == trial.user_attrs["method"]
+        assert summary.settings["params"] == json.loads(json.dumps(trial.params))
+    scores, task, metric = scores_from_run_folders(folders)
+    expected: dict[str, list[float]] = {}
+    for summary in summaries:
+        expected.setdefault(summary.method, []).append(summary.trained_return_mean)
+    assert scores == expected and metric == "team return"

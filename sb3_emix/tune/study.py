@@ -19,6 +19,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import EMIX
 from sb3_emix.presets import complete_preset, get_preset, make_env, method_name, preset_to_jsonable
+from sb3_emix.run import RunSummary, build_run, env_module, jsonable
 from sb3_emix.tune.report import write_reports
 from sb3_emix.tune.space import (
     EMIX_DEFAULTS,
@@ -30,7 +31,6 @@ from sb3_emix.tune.space import (
     trial_model_kwargs,
 )
 from sb3_emix.tune.storage import DEFAULT_HEARTBEAT_INTERVAL, open_storage, quiet_experimental, shown_url
-from sb3_emix.vec_env import make_team_vec_env
 
 SAMPLERS = ("tpe", "random", "grid")
 PRUNERS = ("median", "none")
@@ -57,12 +57,26 @@ class TrialEvalCallback(EvalCallback):
     :param n_eval_episodes: episodes per evaluation
     :param eval_freq: callback calls (env steps, with one env copy) between evaluations
     :param eval_seed: seed of the evaluation env before every evaluation
+    :param log_path: folder for ``evaluations.npz`` (``None``: none written)
     """
 
     def __init__(
-        self, eval_env: VecEnv, trial: optuna.Trial, n_eval_episodes: int, eval_freq: int, eval_seed: int
+        self,
+        eval_env: VecEnv,
+        trial: optuna.Trial,
+        n_eval_episodes: int,
+        eval_freq: int,
+        eval_seed: int,
+        log_path: str | None = None,
     ) -> None:
-        super().__init__(eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, deterministic=True, verbose=0)
+        super().__init__(
+            eval_env,
+            n_eval_episodes=n_eval_episodes,
+            eval_freq=eval_freq,
+            log_path=log_path,
+            deterministic=True,
+            verbose=0,
+        )
         self.trial = trial
         self.eval_seed = eval_seed
         self.is_pruned = False
@@ -112,6 +126,7 @@ class TrialRun(NamedTuple):
     :param seed: seed of every trial's model and env
     :param device: torch device
     :param overlap_learning: each trial's ``EMIX(overlap_learning=...)``
+    :param output: the study's folder, where each complete trial writes ``trials/<number>/summary.json``
     """
 
     n_trials: int
@@ -121,6 +136,7 @@ class TrialRun(NamedTuple):
     seed: int
     device: str
     overlap_learning: bool = False
+    output: str | None = None
 
 
 class _Objective:
@@ -142,21 +158,22 @@ class _Objective:
         trial.set_user_attr("method", method_name({**EMIX_DEFAULTS, **model_kwargs}))
         trial.set_user_attr("host", f"{socket.gethostname()}:{os.getpid()}")
         trial.set_user_attr("overlap_learning", run.overlap_learning)
-        env_spec, env_kwargs, team_kwargs = self.preset["env"], self.preset["env_kwargs"], self.preset["team_kwargs"]
-        train_env = make_team_vec_env(make_env(env_spec, env_kwargs), **team_kwargs)
-        eval_env = make_team_vec_env(make_env(env_spec, env_kwargs), **team_kwargs)
+        preset = self.preset
+        start = time.perf_counter()
+        model, train_env, eval_env = build_run(
+            preset["env"],
+            preset["env_kwargs"],
+            preset["team_kwargs"],
+            {**model_kwargs, "overlap_learning": run.overlap_learning},
+            run.seed,
+            run.device,
+        )
         try:
-            model = EMIX(
-                "MlpPolicy",
-                train_env,
-                seed=run.seed,
-                device=run.device,
-                verbose=0,
-                overlap_learning=run.overlap_learning,
-                **model_kwargs,
-            )
-            eval_freq = max(1, run.timesteps // run.n_evaluations)
-            callback = TrialEvalCallback(eval_env, trial, run.eval_episodes, eval_freq, run.seed + EVAL_SEED_OFFSET)
+            # eval_freq counts callback calls, one per step of all the copies.
+            eval_freq = max(1, run.timesteps // run.n_evaluations // train_env.num_envs)
+            folder = None if run.output is None else str(Path(run.output) / "trials" / str(trial.number))
+            seed = run.seed + EVAL_SEED_OFFSET
+            callback = TrialEvalCallback(eval_env, trial, run.eval_episodes, eval_freq, seed, log_path=folder)
             model.learn(run.timesteps, callback=callback)
         finally:
             train_env.close()
@@ -165,7 +182,35 @@ class _Objective:
             raise optuna.TrialPruned()
         if not callback.n_reports:
             raise RuntimeError(f"no evaluation in {run.timesteps} steps: raise timesteps or n_evaluations")
+        if run.output is not None:
+            self._write_summary(trial, model, callback, model_kwargs, time.perf_counter() - start)
         return float(callback.last_mean_reward)
+
+    def _write_summary(
+        self, trial: optuna.Trial, model: EMIX, callback: TrialEvalCallback, model_kwargs: dict, wall_time: float
+    ) -> None:
+        """The trial's run summary, in ``<output>/trials/<number>/`` (``sb3-emix compare`` reads it)."""
+        preset, run = self.preset, self.run
+        wins = callback.evaluations_successes
+        summary = RunSummary(
+            method=trial.user_attrs["method"],
+            preset=None,
+            env=preset["env"],
+            timesteps=run.timesteps,
+            seed=run.seed,
+            trained_return_mean=float(callback.last_mean_reward),
+            trained_return_std=float(np.std(callback.evaluations_results[-1])),
+            n_updates=model._n_updates,
+            trained_win_rate=float(np.mean(wins[-1])) if wins and wins[-1] else None,
+            wall_time_s=round(wall_time, 2),
+            settings_source=f"tune trial {trial.number} of study {trial.study.study_name}",
+            env_module=env_module(preset["env"]),
+            overlap_learning=run.overlap_learning,
+            settings=jsonable(
+                {"env_kwargs": preset["env_kwargs"], "model_kwargs": model_kwargs, "params": trial.params}
+            ),
+        )
+        summary.write(Path(run.output) / "trials" / str(trial.number))
 
 
 class _StopAtNTrials:
@@ -313,7 +358,7 @@ def optimize(
     :param device: torch device of the trials
     :param overlap_learning: each trial takes its gradient steps in a learner process
         (``EMIX(overlap_learning=True)``, CPU only): more steps per second where the machine has
-        two cores per trial at once (docs/benchmarks.md). Off by default, as in :class:`~sb3_emix.EMIX`:
+        two cores per trial at once (docs/performance.md). Off by default, as in :class:`~sb3_emix.EMIX`:
         the calling script must guard its entry point (``if __name__ == "__main__":``);
         ``sb3-emix tune`` turns it on where the cores allow
     :param show_progress_bar: show Optuna's progress bar of trials
@@ -377,7 +422,7 @@ def optimize(
     # A trial of a worker that died before this one started is retried now, not after a trial.
     with quiet_experimental():
         optuna.storages.fail_stale_trials(study)
-    run = TrialRun(n_trials, timesteps, n_evaluations, eval_episodes, seed, device, overlap_learning)
+    run = TrialRun(n_trials, timesteps, n_evaluations, eval_episodes, seed, device, overlap_learning, str(out_dir))
     objective = _Objective(preset, method, space, run)
     while True:
         remaining = n_trials - counted_trials(study)

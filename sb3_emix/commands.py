@@ -1,0 +1,528 @@
+"""The commands of ``sb3-emix``: what each does once :mod:`sb3_emix.cli` has parsed its arguments."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shlex
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import get_device
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_emix.compare import compare, comparison_table, plot_comparison, scores_from_run_folders
+from sb3_emix.emix import EMIX
+from sb3_emix.evaluation import TeamEvaluation, evaluate_team
+from sb3_emix.plotting import plot_learning_curve
+from sb3_emix.presets import (
+    DEFAULT_TIMESTEPS,
+    METHODS,
+    PRESETS,
+    build_team_env,
+    builds_copies,
+    get_preset,
+    load_preset_file,
+    make_env,
+    method_name,
+)
+from sb3_emix.record import RecordError, record
+from sb3_emix.run import (
+    RunSummary,
+    SaveRun,
+    build_run,
+    clear_run_folder,
+    env_module,
+    is_run_folder,
+    jsonable,
+    merge_evaluations,
+    merge_progress,
+    model_settings,
+)
+from sb3_emix.vec_env import team_env_settings
+
+DEFAULT_PRESET = "simple_spread"
+
+
+class CLIError(Exception):
+    """A mistake in the command line (unknown preset, bad env spec, bad JSON): exit status 2."""
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise CLIError(f"--env-kwargs is not valid JSON ({error.msg} at char {error.pos}): {text!r}") from error
+    if not isinstance(value, dict):
+        raise CLIError(f"--env-kwargs must be a JSON object like '{{\"N\": 3}}', got {text!r}")
+    return value
+
+
+def _preset_name(args: argparse.Namespace) -> str | None:
+    """
+    The preset a command runs: ``--preset``, the ``--preset-file``'s name without its
+    extension, :data:`DEFAULT_PRESET`, or ``None`` for ``--env`` alone.
+    """
+    if args.preset_file:
+        return Path(args.preset_file).stem
+    return args.preset or (None if args.env else DEFAULT_PRESET)
+
+
+def _resolve_env(args: argparse.Namespace) -> tuple[dict[str, Any] | None, str, dict[str, Any]]:
+    """
+    Return the preset used (``None`` for ``--env`` without ``--preset``), the env spec and its
+    kwargs from ``--preset``/``--preset-file``/``--env``/``--env-kwargs``.
+    """
+    if args.preset and args.preset_file:
+        raise CLIError("give --preset or --preset-file, not both")
+    name = _preset_name(args)
+    try:
+        if args.preset_file:
+            preset = load_preset_file(args.preset_file)
+        else:
+            # A custom env gets EMIX's defaults, not the default preset's settings, made for its task.
+            preset = get_preset(name) if name else None
+    except KeyError as error:
+        raise CLIError(error.args[0]) from error
+    except ValueError as error:
+        raise CLIError(str(error)) from error
+    env_kwargs = _json_object(args.env_kwargs) if args.env_kwargs else {}
+    if args.env:
+        # A custom env brings its own kwargs: the preset's belong to the preset's env.
+        return preset, args.env, env_kwargs
+    return preset, preset["env"], {**preset["env_kwargs"], **env_kwargs}
+
+
+def _build_env(spec: str, env_kwargs: dict[str, Any]) -> Any:
+    """:func:`make_env` (a team VecEnv too), with the user's mistakes turned into :class:`CLIError`."""
+    try:
+        return make_env(spec, env_kwargs, allow_vec_env=True)
+    except (ImportError, AttributeError, TypeError, ValueError) as error:
+        raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
+
+
+def _build_team_env(
+    spec: str, env_kwargs: dict[str, Any], team_kwargs: dict[str, Any], n_envs: int | None = None, num_cpus: int = 0
+) -> VecEnv:
+    """:func:`build_team_env`, with the user's mistakes turned into :class:`CLIError`."""
+    try:
+        return build_team_env(spec, env_kwargs, n_envs, num_cpus, team_kwargs)
+    except (ImportError, AttributeError, TypeError, ValueError) as error:
+        raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
+
+
+def _run_name(args: argparse.Namespace) -> str:
+    if args.env:
+        return re.sub(r"[^A-Za-z0-9]+", "_", args.env.rsplit(".", 1)[-1]).strip("_")
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", _preset_name(args) or DEFAULT_PRESET)
+
+
+def _train_settings(args: argparse.Namespace, preset: dict[str, Any] | None) -> tuple[dict[str, Any], str]:
+    """The model's keyword arguments (preset, then --method, then the flags) and their source, said in a line."""
+    model_kwargs = dict(preset["model_kwargs"]) if preset else {}
+    if args.method:
+        model_kwargs.update(METHODS[args.method])
+    overrides = {
+        "beta": args.beta,
+        "surprise_update": args.surprise_update,
+        "n_target_mixers": args.n_target_mixers,
+        "mixer": args.mixer,
+        "learning_starts": args.learning_starts,
+        "batch_size": args.batch_size,
+    }
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    model_kwargs.update(overrides)
+    if args.preset_file:
+        source = f"preset file {args.preset_file}"
+    else:
+        source = f"preset {_preset_name(args)}" if preset else "EMIX defaults (no --preset)"
+    method = f"; method {args.method}" if args.method else ""
+    print(f"Settings: {source}{method}" + (f"; overrides {overrides}" if overrides else ""))
+    return model_kwargs, source
+
+
+def _run_folder(args: argparse.Namespace, method: str) -> Path:
+    """The run folder, refused in one line where it holds an earlier run and neither flag says what to do."""
+    label = re.sub(r"[^a-z0-9.]+", "_", method.lower()).strip("_")
+    out_dir = Path(args.output or f"runs/{label}_{_run_name(args)}_seed{args.seed}")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CLIError(f"--output {out_dir} is a file, not a folder: name a folder for the run")
+    if args.resume and not (out_dir / "model.zip").exists():
+        raise CLIError(f"--resume: {out_dir} holds no model.zip to continue (train it first, without --resume)")
+    if is_run_folder(out_dir) and not (args.overwrite or args.resume):
+        raise CLIError(
+            f"{out_dir} holds an earlier run: pass --overwrite to replace it, --resume to continue it, "
+            "or --output for another folder"
+        )
+    return out_dir
+
+
+def train(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix train``: evaluate, train, evaluate again and write the run folder.
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    start = time.perf_counter()
+    th.set_num_threads(args.threads)
+    if args.overwrite and args.resume:
+        raise CLIError("give --overwrite or --resume, not both")
+    preset, spec, env_kwargs = _resolve_env(args)
+    timesteps = args.timesteps or (preset["timesteps"] if preset else DEFAULT_TIMESTEPS)
+    model_kwargs, settings_source = _train_settings(args, preset)
+    team_kwargs = dict(preset["team_kwargs"]) if preset else {}
+    overlap = _overlap_learning(args, runs_at_once=1)
+    settings = model_settings({**model_kwargs, "seed": args.seed, "device": args.device, "overlap_learning": overlap})
+    method = method_name(settings)
+    out_dir = _run_folder(args, method)
+    try:
+        run = build_run(
+            spec,
+            env_kwargs,
+            team_kwargs,
+            {**model_kwargs, "overlap_learning": overlap},
+            args.seed,
+            args.device,
+            args.n_envs,
+            args.num_cpus,
+            verbose=1,
+        )
+    except (ImportError, AttributeError, TypeError, ValueError) as error:
+        raise CLIError(f"cannot train on {spec!r} with {env_kwargs}: {error}") from error
+    model, eval_env = run.model, run.eval_env
+    old_progress, old_evaluations, earlier = None, None, None
+    if args.resume:
+        earlier = RunSummary.read(out_dir) if (out_dir / "summary.json").exists() else None
+        model = _resume(args, out_dir, run)
+        old_progress = (out_dir / "progress.csv").read_text() if (out_dir / "progress.csv").exists() else None
+        if (out_dir / "evaluations.npz").exists():
+            old_evaluations = dict(np.load(out_dir / "evaluations.npz"))
+            (out_dir / "evaluations.npz").unlink()  # EvalCallback writes the new ones afresh
+        print(f"Resumed {out_dir} at {model.num_timesteps:,} of {timesteps:,} steps")
+    elif args.overwrite and is_run_folder(out_dir):
+        clear_run_folder(out_dir)
+    # Created only now: a run that fails on its env or settings leaves no empty folder behind.
+    out_dir.mkdir(parents=True, exist_ok=True)
+    logger = configure(str(out_dir), ["stdout", "csv"])
+    model.set_logger(logger)
+
+    # Seeding the resets makes the untrained and trained evaluations play the same episodes.
+    if earlier is not None:
+        untrained = TeamEvaluation(
+            earlier.untrained_return_mean, earlier.untrained_return_std, earlier.untrained_win_rate, args.eval_episodes
+        )
+    else:
+        untrained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
+    print(f"Untrained greedy {untrained.describe()}")
+    # eval_freq counts callback calls, one per step of all n_envs copies.
+    eval_every = min(max(timesteps // 10, 1000), timesteps)
+    eval_callback = EvalCallback(
+        eval_env,
+        n_eval_episodes=args.eval_episodes,
+        eval_freq=max(1, eval_every // run.train_env.num_envs),
+        log_path=str(out_dir),
+        deterministic=True,
+        verbose=0,
+        callback_after_eval=SaveRun(out_dir),
+    )
+    # A resumed run evaluates on the same grid of steps as before (EvalCallback counts its calls).
+    eval_callback.n_calls = model.num_timesteps // run.train_env.num_envs
+    remaining = max(0, timesteps - model.num_timesteps)
+    with warnings.catch_warnings():
+        # SB3's progress bar is tqdm.rich, which warns on every run that it is experimental.
+        warnings.filterwarnings("ignore", message="rich is experimental")
+        model.learn(
+            remaining,
+            callback=eval_callback,
+            log_interval=args.log_interval,
+            progress_bar=True,
+            reset_num_timesteps=not args.resume,
+        )
+    trained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
+    if model._n_updates == 0:
+        first = max(model.batch_size, model.learning_starts)
+        print(
+            f"No gradient step was taken: the first needs {first} episodes in the replay buffer "
+            f"(max(batch_size, learning_starts), counted in episodes) and {timesteps} steps collected "
+            f"{model._episode_num}, so the trained model is the untrained one. Raise --timesteps or lower "
+            "--learning-starts / --batch-size."
+        )
+    model.save(out_dir / "model.zip")
+    model.save_replay_buffer(out_dir / "replay_buffer.pkl")
+    logger.close()
+    merge_progress(old_progress, out_dir / "progress.csv")
+    merge_evaluations(old_evaluations, out_dir / "evaluations.npz")
+    model.env.close()
+    eval_env.close()
+
+    title = f"{method} on {_run_name(args)} (seed {args.seed})"
+    plot_learning_curve(out_dir, untrained.return_mean, title=title, untrained_win_rate=untrained.win_rate)
+    gif = None if args.no_gif else _record_run(model, spec, env_kwargs, out_dir, args.seed)
+    summary = RunSummary(
+        method=method,
+        preset=_preset_name(args),
+        env=spec,
+        timesteps=timesteps,
+        seed=args.seed,
+        untrained_return_mean=untrained.return_mean,
+        untrained_return_std=untrained.return_std,
+        trained_return_mean=trained.return_mean,
+        trained_return_std=trained.return_std,
+        n_updates=model._n_updates,
+        untrained_win_rate=untrained.win_rate,
+        trained_win_rate=trained.win_rate,
+        wall_time_s=round(time.perf_counter() - start + (earlier.wall_time_s or 0 if earlier else 0), 2),
+        settings_source=settings_source,
+        env_module=env_module(spec),
+        overlap_learning=overlap,
+        gif=None if gif is None else gif.name,
+        command=shlex.join(["sb3-emix", *sys.argv[1:]]) if args.argv is None else shlex.join(["sb3-emix", *args.argv]),
+        settings=jsonable(
+            {
+                "env_kwargs": env_kwargs,
+                "model_kwargs": model_kwargs,
+                "model_settings": settings,
+                "team_settings": team_env_settings(model.env),
+                "n_envs": run.train_env.num_envs,
+                "num_cpus": args.num_cpus,
+                "eval_episodes": args.eval_episodes,
+                "eval_every": eval_every,
+                "log_interval": args.log_interval,
+                "device": args.device,
+                "threads": args.threads,
+            }
+        ),
+    )
+    summary.write(out_dir)
+    print(
+        f"Greedy evaluation: untrained {untrained.describe()} -> trained {trained.describe()} after "
+        f"{model._n_updates} gradient steps; wall time {summary.wall_time_s:.1f} s; run folder {out_dir}"
+    )
+    return 0
+
+
+def _resume(args: argparse.Namespace, out_dir: Path, run: Any) -> EMIX:
+    """The run folder's model on the run's training env, with its replay buffer."""
+    try:
+        model = EMIX.load(out_dir / "model.zip", env=run.train_env, device=args.device)
+    except ValueError as error:
+        raise CLIError(f"--resume: {error}") from error
+    if not (out_dir / "replay_buffer.pkl").exists():
+        raise CLIError(f"--resume: {out_dir} has no replay_buffer.pkl: the run cannot continue exactly")
+    model.load_replay_buffer(out_dir / "replay_buffer.pkl")
+    return model
+
+
+def _recording_env(spec: str, env_kwargs: dict[str, Any]) -> Any:
+    """
+    The env a recording plays: one copy of a team VecEnv that draws itself (SMAX's), or the
+    ParallelEnv built with ``render_mode="rgb_array"``.
+    """
+    if builds_copies(spec):
+        return _build_team_env(spec, env_kwargs, {}, n_envs=1)
+    probe = _build_env(spec, env_kwargs)
+    modes = probe.metadata.get("render_modes", [])
+    probe.close()
+    if "rgb_array" not in modes:
+        raise CLIError(f"the env has no rgb_array render mode (render_modes {modes})")
+    try:
+        return make_env(spec, {**env_kwargs, "render_mode": "rgb_array"})
+    except TypeError as error:
+        raise CLIError(f"{spec!r} takes no render_mode, so it cannot be recorded ({error})") from error
+
+
+def _record_run(model: EMIX, spec: str, env_kwargs: dict[str, Any], out_dir: Path, seed: int) -> Path | None:
+    """
+    One greedy episode of the trained model as ``policy_episode0_return<R>.gif`` in the run
+    folder, when the env can draw frames; otherwise a line that says why not.
+
+    :return: the GIF's path, or ``None``
+    """
+    try:
+        recordings = record(model, _recording_env(spec, env_kwargs), out_dir / "policy", seed=seed)
+    except (CLIError, RecordError) as error:
+        print(f"No GIF of the policy: {error}.")
+        return None
+    print(f"Recorded a greedy episode: {recordings[0].paths[0]}")
+    return recordings[0].paths[0]
+
+
+def record_command(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix record``: greedy episodes of a saved model as GIF (and MP4 with imageio-ffmpeg).
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    th.set_num_threads(args.threads)
+    model = _load_model(args, env=None)
+    _, spec, env_kwargs = _resolve_env(args)
+    env = _recording_env(spec, env_kwargs)
+    stem = Path(args.output) / Path(args.model).stem
+    try:
+        recordings = record(model, env, stem, n_episodes=args.episodes, seed=args.seed, fps=args.fps)
+    except RecordError as error:
+        raise CLIError(f"cannot record {spec!r}: {error}") from error
+    for recording in recordings:
+        files = ", ".join(str(p) for p in recording.paths)
+        print(f"Team return {recording.team_return:.3f} over {recording.n_frames} steps: {files}")
+    return 0
+
+
+def compare_command(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix compare``: IQM, probability of improvement and performance profiles of run folders.
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    try:
+        scores, task, metric = scores_from_run_folders(args.runs)
+        baseline = args.baseline or next(iter(scores))
+        result = compare(scores, baseline, task=task)
+    except (ImportError, ValueError) as error:
+        raise CLIError(str(error)) from error
+    print(f"Final greedy {metric} of each run, {task}:")
+    print(comparison_table(result))
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"Figure: {plot_comparison(scores, result, out / 'comparison.png')}")
+    return 0
+
+
+def _load_model(args: argparse.Namespace, env: Any) -> EMIX:
+    """The model of ``args.model``, with a message for a missing or unreadable file."""
+    path = Path(args.model)
+    if not path.exists() and not path.with_suffix(".zip").exists():
+        raise CLIError(f"no model file {args.model!r}")
+    try:
+        return EMIX.load(path, env=env, device=args.device)
+    except ValueError as error:
+        # A corrupt file is the file's fault; only a mismatch with the env is helped by naming it.
+        hint = " (pass the model's --preset or --env)" if "different env" in str(error) else ""
+        raise CLIError(f"{error}{hint}") from error
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix evaluate``: greedy team return of a saved model.
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    th.set_num_threads(args.threads)
+    _, spec, env_kwargs = _resolve_env(args)
+    # load() rebuilds the team env as it was for training (reward aggregation, black death) and
+    # says which sizes differ when the env is not the one the model was trained on.
+    model = _load_model(args, env=_build_env(spec, env_kwargs))
+    env = model.get_env()
+    result = evaluate_team(model, env, args.episodes, args.seed)
+    env.close()
+    print(f"Greedy {result.describe()}")
+    return 0
+
+
+def _overlap_learning(args: argparse.Namespace, runs_at_once: int) -> bool:
+    """
+    Whether the runs take their gradient steps in a learner process: ``--overlap-learning`` /
+    ``--no-overlap-learning`` where given, otherwise on for the CPU when every run can have two
+    cores (one acting, one learning). The commands' ``main`` is guarded, so the process may start.
+
+    :param args: parsed command line (``overlap_learning``, ``device``)
+    :param runs_at_once: runs training at the same time in this process (tune's ``--n-jobs``)
+    :return: the setting
+    """
+    on_cpu = get_device(args.device).type == "cpu"
+    if args.overlap_learning and not on_cpu:
+        raise CLIError(
+            f"--overlap-learning needs --device cpu (got {args.device!r}): its learner process shares CPU memory"
+        )
+    if args.overlap_learning is not None:
+        return args.overlap_learning
+    return on_cpu and (os.cpu_count() or 1) >= 2 * runs_at_once
+
+
+def tune(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix tune``: run, resume or join an Optuna study (:func:`sb3_emix.tune.optimize`).
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    try:
+        from sb3_emix import tune as tuning
+    except ImportError as error:
+        raise CLIError(str(error)) from error
+    from optuna.trial import TrialState
+
+    th.set_num_threads(args.threads)
+    preset, spec, env_kwargs = _resolve_env(args)
+    name = _run_name(args)
+    base = {**(preset or {}), "env": spec, "env_kwargs": env_kwargs}
+    if not preset:
+        base["description"] = f"{spec} with EMIX's defaults"
+    study_name = args.study_name or f"{args.method}_{name}"
+    output = args.output or f"runs/tune_{study_name}"
+    try:
+        study = tuning.optimize(
+            base,
+            method=args.method,
+            search_space=args.search_space,
+            timesteps=args.timesteps,
+            n_trials=args.n_trials,
+            n_jobs=args.n_jobs,
+            timeout=args.timeout,
+            seed=args.seed,
+            sampler=args.sampler,
+            pruner=args.pruner,
+            storage=args.storage,
+            study_name=study_name,
+            output=output,
+            n_evaluations=args.n_evaluations,
+            eval_episodes=args.eval_episodes,
+            heartbeat_interval=args.heartbeat_interval,
+            device=args.device,
+            overlap_learning=_overlap_learning(args, runs_at_once=args.n_jobs),
+        )
+    except tuning.TuneError as error:
+        raise CLIError(str(error)) from error
+    counts = {state: len(study.get_trials(deepcopy=False, states=(state,))) for state in TrialState}
+    print(
+        f"Study {study.study_name!r}: "
+        + ", ".join(f"{n} {state.name.lower()}" for state, n in counts.items() if n)
+        + f"; reports in {output}"
+    )
+    finished = counts[TrialState.COMPLETE] + counts[TrialState.PRUNED]
+    if finished < args.n_trials:
+        running = counts[TrialState.RUNNING]
+        why = f"{running} still running in other workers" if running else "its timeout or failed trials ended it"
+        print(f"The study has {finished} of its {args.n_trials} trials ({why}): run the same command again.")
+    if counts[TrialState.COMPLETE]:
+        best = study.best_trial
+        print(f"Best trial {best.number}: greedy team return {best.value:.4g} with {best.params}")
+        print(f"Train with it: sb3-emix train --preset-file {Path(output) / 'best_preset.json'}")
+    return 0
+
+
+def list_presets(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix presets``: name, env, timesteps and description of each preset.
+
+    :param args: parsed command line (unused)
+    :return: exit status
+    """
+    width = max(len(name) for name in PRESETS)
+    for name, preset in PRESETS.items():
+        print(f"{name:<{width}}  {preset['env']}  {preset['timesteps']:,} steps")
+        print(f"{'':<{width}}  {preset['description']}")
+    return 0

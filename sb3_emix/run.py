@@ -1,0 +1,302 @@
+"""One training run: its env, model and evaluation env, and the ``summary.json`` that records it.
+
+:func:`build_run` is what ``sb3-emix train``, ``sb3-emix tune``'s trials and the learning
+benchmark all build a run with; :class:`RunSummary` is the one schema of ``summary.json``, written
+by ``train`` and by each tune trial and read by ``sb3-emix compare``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import inspect
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_emix.emix import EMIX
+from sb3_emix.envs.mpe import mpe2_module_name
+from sb3_emix.presets import build_team_env
+from sb3_emix.utils import atomic_save
+
+SUMMARY_FILE = "summary.json"
+# EMIX arguments that only build the team env around a ParallelEnv: run settings, reported apart.
+ENV_SETTINGS = ("n_envs", "num_cpus", "black_death", "reward_aggregation")
+
+
+class Run(NamedTuple):
+    """
+    What :func:`build_run` builds.
+
+    :param model: the model, on ``train_env``
+    :param train_env: the team VecEnv it trains on
+    :param eval_env: a separate team VecEnv for greedy evaluations, so that they neither disturb
+        nor depend on the training episodes
+    """
+
+    model: EMIX
+    train_env: VecEnv
+    eval_env: VecEnv
+
+
+def build_run(
+    env: str,
+    env_kwargs: dict[str, Any],
+    team_kwargs: dict[str, Any],
+    model_kwargs: dict[str, Any],
+    seed: int,
+    device: str = "cpu",
+    n_envs: int | None = None,
+    num_cpus: int = 0,
+    verbose: int = 0,
+) -> Run:
+    """
+    The model and both envs of a run.
+
+    :param env: a preset name or ``"module:callable"`` env spec
+    :param env_kwargs: the env's keyword arguments (merged over a preset's)
+    :param team_kwargs: team settings (``make_team_vec_env``'s keyword arguments)
+    :param model_kwargs: :class:`~sb3_emix.EMIX` keyword arguments (``overlap_learning`` among them)
+    :param seed: seed of the model and the training env
+    :param device: torch device
+    :param n_envs: env copies of the training env (``None``: the preset's, else 1); the
+        evaluation env has the preset's (1 for a ParallelEnv)
+    :param num_cpus: worker processes for the training env's copies
+    :param verbose: EMIX's verbosity
+    :return: the run
+    """
+    train_env = build_team_env(env, env_kwargs, n_envs, num_cpus, team_kwargs)
+    eval_env = build_team_env(env, env_kwargs, None, 0, team_kwargs)
+    try:
+        model = EMIX("MlpPolicy", train_env, seed=seed, device=device, verbose=verbose, **model_kwargs)
+    except BaseException:
+        train_env.close()
+        eval_env.close()
+        raise
+    return Run(model, train_env, eval_env)
+
+
+def model_settings(model_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """
+    Every model setting of :class:`~sb3_emix.EMIX` a run uses: its defaults, overridden by
+    ``model_kwargs``. The env settings (:data:`ENV_SETTINGS`) are the team env's, reported apart.
+
+    :param model_kwargs: the keyword arguments given to ``EMIX``
+    :return: one value per ``EMIX`` argument (not ``policy``/``env`` nor the env settings)
+    """
+    parameters = inspect.signature(EMIX.__init__).parameters
+    settings = {
+        name: parameter.default
+        for name, parameter in parameters.items()
+        if parameter.default is not inspect.Parameter.empty and not name.startswith("_") and name not in ENV_SETTINGS
+    }
+    return {**settings, **model_kwargs}
+
+
+def jsonable(value: Any) -> Any:
+    """
+    Settings as JSON values: classes by their import path, anything else unknown by ``repr``.
+
+    :param value: the settings or a value inside them
+    :return: the JSON-compatible copy
+    """
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, type):
+        return f"{value.__module__}.{value.__qualname__}"
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return repr(value)
+
+
+def env_module(spec: str) -> str:
+    """
+    The module that builds the env of ``spec``: for an mpe2 task named without its version, the
+    versioned module the installed mpe2 has (e.g. ``"mpe2.simple_spread_v4"``).
+
+    :param spec: the ``"module:callable"`` env spec
+    :return: the module's name
+    """
+    if spec == "sb3_emix.envs:simple_spread":
+        return mpe2_module_name("simple_spread")
+    return spec.partition(":")[0]
+
+
+@dataclass
+class RunSummary:
+    """
+    ``summary.json`` of a run folder: what ran, how, and its greedy evaluations before and after.
+
+    :param method: the paper's name for the settings (:func:`~sb3_emix.presets.method_name`)
+    :param preset: the preset's name (``None`` for ``--env`` alone)
+    :param env: the env spec
+    :param timesteps: joint env steps trained (the budget)
+    :param seed: seed of the model and the training env
+    :param trained_return_mean: greedy team return after training
+    :param trained_return_std: its standard deviation
+    :param n_updates: gradient steps taken
+    :param untrained_return_mean: greedy team return before training (``None`` where not
+        evaluated, as in tune's trials)
+    :param untrained_return_std: its standard deviation
+    :param untrained_win_rate: fraction of greedy episodes won before training (``None`` where
+        the env reports no wins)
+    :param trained_win_rate: the same after training
+    :param wall_time_s: seconds the run took
+    :param settings_source: where the settings came from (``"preset NAME"``, ...)
+    :param env_module: the module that builds the env
+    :param overlap_learning: whether the gradient steps ran in a learner process
+    :param gif: the recorded episode's file name, or ``None``
+    :param command: the command line that trained it, for people who want to repeat it
+    :param settings: every setting of the run (env, model, evaluation)
+    """
+
+    method: str
+    preset: str | None
+    env: str
+    timesteps: int
+    seed: int
+    trained_return_mean: float
+    trained_return_std: float
+    n_updates: int
+    untrained_return_mean: float | None = None
+    untrained_return_std: float | None = None
+    untrained_win_rate: float | None = None
+    trained_win_rate: float | None = None
+    wall_time_s: float | None = None
+    settings_source: str = ""
+    env_module: str = ""
+    overlap_learning: bool = False
+    gif: str | None = None
+    command: str | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def task(self) -> str:
+        """The preset's name, else the env spec: what ``compare`` groups by."""
+        return self.preset or self.env
+
+    def write(self, folder: str | Path) -> Path:
+        """
+        Write ``summary.json`` into ``folder``, atomically.
+
+        :param folder: the run folder
+        :return: the file written
+        """
+        text = json.dumps(jsonable(dataclasses.asdict(self)), indent=2) + "\n"
+        return atomic_save(Path(folder) / SUMMARY_FILE, lambda file: file.write(text.encode()), "json")
+
+    @classmethod
+    def read(cls, folder: str | Path) -> RunSummary:
+        """
+        The summary of a run folder, with one-line errors for a folder that is not a run.
+
+        :param folder: the run folder
+        :return: the summary
+        :raises ValueError: no ``summary.json``, or one of another shape
+        """
+        path = Path(folder) / SUMMARY_FILE
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"{folder} is not a run folder of sb3-emix train: it has no {SUMMARY_FILE}") from None
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path} cannot be read ({error})") from None
+        names = {f.name for f in dataclasses.fields(cls)}
+        required = {
+            f.name
+            for f in dataclasses.fields(cls)
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        }
+        if not isinstance(data, dict) or required - set(data):
+            missing = sorted(required - set(data)) if isinstance(data, dict) else sorted(required)
+            raise ValueError(f"{path} is not a summary of sb3-emix train (missing {', '.join(missing)})")
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+# The files a run folder holds besides summary.json, removed by --overwrite with the old GIFs.
+RUN_FILES = ("model.zip", "replay_buffer.pkl", "progress.csv", "evaluations.npz", "learning_curve.png")
+
+
+def is_run_folder(folder: Path) -> bool:
+    """
+    Whether ``folder`` holds a run of ``sb3-emix train`` (finished, or checkpointed).
+
+    :param folder: the folder
+    :return: the answer
+    """
+    return (folder / SUMMARY_FILE).exists() or (folder / "model.zip").exists()
+
+
+def clear_run_folder(folder: Path) -> None:
+    """
+    Remove a run's files from ``folder`` (``--overwrite``), the GIFs of its episodes included.
+
+    :param folder: a run folder
+    """
+    for name in (*RUN_FILES, SUMMARY_FILE):
+        (folder / name).unlink(missing_ok=True)
+    for gif in folder.glob("policy_episode*"):
+        gif.unlink()
+
+
+class SaveRun(BaseCallback):
+    """
+    After each evaluation, save the model and its replay buffer into the run folder (atomically),
+    so that ``sb3-emix train --resume`` continues a run that was stopped or killed.
+
+    :param folder: the run folder
+    """
+
+    def __init__(self, folder: Path) -> None:
+        super().__init__()
+        self.folder = folder
+
+    def _on_step(self) -> bool:
+        self.model.save(self.folder / "model.zip")
+        self.model.save_replay_buffer(self.folder / "replay_buffer.pkl")
+        return True
+
+
+def merge_progress(old_csv: str | None, path: Path) -> None:
+    """
+    Put the rows of a resumed run's earlier ``progress.csv`` before the new ones (SB3's logger
+    starts the file afresh), with the columns of both.
+
+    :param old_csv: the earlier file's text (``None``: nothing to merge)
+    :param path: the new ``progress.csv``
+    """
+    if not old_csv:
+        return
+    old = list(csv.DictReader(io.StringIO(old_csv)))
+    with path.open(newline="") as file:
+        new = list(csv.DictReader(file))
+    columns = list(dict.fromkeys([k for row in old + new for k in row]))
+    with path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(old + new)
+
+
+def merge_evaluations(old: dict[str, np.ndarray] | None, path: Path) -> None:
+    """
+    Put a resumed run's earlier evaluations before the new ones in ``evaluations.npz``.
+
+    :param old: the earlier file's arrays (``None``: nothing to merge)
+    :param path: the new ``evaluations.npz``
+    """
+    if not old:
+        return
+    if not path.exists():  # no evaluation since the resume
+        np.savez(path, **old)
+        return
+    new = dict(np.load(path))
+    merged = {k: np.concatenate([old[k], new[k]]) for k in new if k in old and old[k].size and new[k].size}
+    np.savez(path, **{**new, **merged})
