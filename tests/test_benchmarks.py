@@ -59,6 +59,21 @@ def test_throughput_writes_the_results_where_asked(throughput, tmp_path, monkeyp
     assert (tmp_path / "benchmarks" / "results" / "throughput.json").is_file()
 
 
+def test_throughput_smax_writes_a_row_per_copy_count_with_both_cadences(throughput, tmp_path, monkeypatch, capsys):
+    calls = []
+    monkeypatch.setattr(throughput, "training", lambda task, steps, **kw: calls.append(kw) or 1000.0)
+    monkeypatch.setattr(throughput, "smax_compile_s", lambda n_envs: 10.0 + n_envs)
+    monkeypatch.setattr(sys, "argv", ["throughput.py", "--smax", "--quick", "--repeats", "1", "--out", "s.json"])
+    monkeypatch.chdir(tmp_path)
+    throughput.main()
+    smax = json.loads((tmp_path / "s.json").read_text())["smax"]
+    assert [row["n_envs"] for row in smax["rows"]] == list(throughput.SMAX_N_ENVS)
+    assert smax["compile_s"] == {"1": 11.0, "16": 26.0}
+    cadences = {(kw["n_envs"], kw["overlap_learning"], kw["train_freq"], kw["gradient_steps"]) for kw in calls}
+    assert (16, True, (128, "step"), 8) in cadences and (16, False, (1, "episode"), 1) in cadences
+    assert "| 16 | 1,000 |" in capsys.readouterr().out
+
+
 def test_breakdown_parts_are_non_negative_and_add_up_to_at_most_the_wall_time():
     throughput = load_throughput()
     originals = [th.Tensor.backward, EpisodeAccumulator.add, th.nn.utils.clip_grad_norm_]
