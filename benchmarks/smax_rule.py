@@ -1,7 +1,7 @@
 """The decision rule of the SMAX comparison (benchmarks/results/smax/PLAN.md), applied.
 
-    python benchmarks/smax_rule.py                      # the committed runs
-    python benchmarks/smax_rule.py --out OTHER_FOLDER   # another copy of the grid
+    python benchmarks/smax_rule.py                      # the committed runs (learning.csv)
+    python benchmarks/smax_rule.py --out OTHER_FOLDER   # the grid's own output folder (runs/)
 
 Prints the pre-screen, then per map every cell's final greedy win rate and area under the
 win-rate curve, the paired differences EMIX - QMIX, EMIX - TwinQMIX and TwinQMIX - QMIX (mean with
@@ -54,12 +54,15 @@ def run_scores(rows: Sequence[dict], budget: int = BUDGET) -> dict[tuple[str, st
     return scores
 
 
-def interval(values: Sequence[float]) -> str:
-    """``mean [low, high]`` of the 95% t-interval, in points."""
+def interval(values: Sequence[float], signed: bool = True) -> str:
+    """``mean [low, high]`` of the 95% t-interval, in points (with signs for differences)."""
+    if not values:
+        return ""
     mean, half = mean_ci95(list(values))
+    form = "+.1f" if signed else ".1f"
     if math.isnan(half):
-        return f"{mean:+.1f}"
-    return f"{mean:+.1f} [{mean - half:+.1f}, {mean + half:+.1f}]"
+        return f"{mean:{form}}"
+    return f"{mean:{form}} [{mean - half:{form}}, {mean + half:{form}}]"
 
 
 def verdict(differences: Sequence[float], first: str, second: str, n_seeds: int) -> str:
@@ -94,7 +97,9 @@ def map_state(finals: dict[str, list[float]]) -> str:
 
 def prescreen(out: Path) -> None:
     """Print stage 1: QMIX's final and best win rates on each candidate run."""
-    rows = collect_rows(out / "prescreen", list(CANDIDATES), ["QMIX"], [PRESCREEN_SEED])
+    # The grid's folder keeps the pre-screen in prescreen/; the committed learning.csv holds both.
+    folder = out / "prescreen" if (out / "prescreen").is_dir() else out
+    rows = collect_rows(folder, list(CANDIDATES), ["QMIX"], [PRESCREEN_SEED])
     print(f"Stage 1, pre-screen (QMIX, seed {PRESCREEN_SEED}, 1M steps, 128 greedy episodes):\n")
     print("| map | final win rate | best evaluation | learns something |")
     print("|---|---:|---:|---|")
@@ -123,7 +128,7 @@ def compare_map(rows: Sequence[dict], task: str, methods: Sequence[str], pairs: 
         done = [c for c in cells if c is not None]
         finals[method] = [c[0] for c in done]
         text = " | ".join("" if c is None else f"{c[0]:.1f} ({c[1]:.1f})" for c in cells)
-        print(f"| {method} | {text} | {interval(finals[method])} | {interval([c[1] for c in done])} |")
+        print(f"| {method} | {text} | {interval(finals[method], False)} | {interval([c[1] for c in done], False)} |")
     state = map_state(finals)
     print(f"\n(each cell: final win rate % (AUC %)); the map is {state}\n")
     print("| difference | seeds | final: mean [95% CI] | Wilcoxon p | AUC: mean [95% CI] | verdict |")

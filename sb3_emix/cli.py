@@ -66,11 +66,19 @@ def _add_env_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+def _integer_at_least(text: str, low: int, what: str) -> int:
+    # argparse would name the converter ("invalid _positive_int value"): say what is expected instead.
+    try:
+        value = int(text)
+    except ValueError:
+        value = low - 1
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
     return value
+
+
+def _positive_int(text: str) -> int:
+    return _integer_at_least(text, 1, "a positive integer")
 
 
 def _surprise_reading(text: str) -> str:
@@ -81,10 +89,7 @@ def _surprise_reading(text: str) -> str:
 
 
 def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
-    return value
+    return _integer_at_least(text, 0, "0 or more")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -399,3 +399,11 @@ def test_train_into_a_file_gets_one_line(tmp_path, capsys):
     assert _quick_train(tmp_path, "--output", str(target)) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "is a file, not a folder" in err and target.read_text() == "x"
+
+
+@pytest.mark.parametrize("value", ["abc", "0", "-3", "1.5"])
+def test_an_integer_flag_that_is_not_one_says_what_it_must_be(capsys, value):
+    with pytest.raises(SystemExit):
+        main(["train", "--timesteps", value])
+    err = capsys.readouterr().err
+    assert f"argument --timesteps: must be a positive integer, got '{value}'" in err and "_positive_int" not in err

@@ -56,12 +56,12 @@ def write_reports(
     """
     Write a study's reports: ``trials.csv`` (``Study.trials_dataframe``), ``best_preset.json``,
     ``optimization_history.png``, ``param_importances.png`` (needs two complete trials),
-    ``intermediate_values.png`` (each trial's evaluations) and ``summary.json``.
+    ``intermediate_values.png`` (each trial's evaluations) and ``study.json``.
 
     :param study: the study
     :param out_dir: the folder
-    :param wall_time_s: seconds the calling command ran, for ``summary.json``
-    :param storage_url: the storage, password hidden, for ``summary.json``
+    :param wall_time_s: seconds the calling command ran, for ``study.json``
+    :param storage_url: the storage, password hidden, for ``study.json``
     :return: file name -> path of what was written
     """
     import matplotlib
@@ -127,6 +127,6 @@ def write_reports(
         summary.update(best_trial=best.number, best_value=best.value, best_params=best.params)
         durations = [t.duration.total_seconds() for t in complete if t.duration is not None]
         summary["trial_time_s"] = {"mean": round(float(np.mean(durations)), 1), "total": round(sum(durations), 1)}
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    written["summary.json"] = out_dir / "summary.json"
+    (out_dir / "study.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    written["study.json"] = out_dir / "study.json"
     return written
