@@ -1,14 +1,19 @@
-"""EMIX's own checks of its numeric arguments: a bad value is named, with its allowed range.
+"""EMIX's own checks of its arguments: a bad value is named, with its allowed range.
 
 Without them a negative learning rate, say, surfaces as torch's "Invalid learning rate: -1.0"
-from inside RMSprop, and an epsilon above 1 never surfaces at all.
+from inside RMSprop, and an epsilon above 1 never surfaces at all. ``learning_starts`` and
+``batch_size`` count episodes, unlike DQN's steps, so ``learn`` also warns when its budget
+cannot reach the first gradient step.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from typing import Any
+
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 
 def _check(name: str, value: Any, ok: bool, allowed: str, meaning: str) -> None:
@@ -21,39 +26,30 @@ def _number(value: Any) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def check_arguments(
-    learning_rate: Any,
-    buffer_size: int,
-    learning_starts: int,
-    batch_size: int,
-    gamma: float,
-    beta: float,
-    target_update_interval: int,
-    exploration_initial_eps: float,
-    exploration_final_eps: float,
-    exploration_steps: int,
-    gradient_steps: int,
-    max_grad_norm: float,
-) -> None:
+def policy_class(policy: str | type, aliases: dict[str, type]) -> type:
     """
-    Refuse values of :class:`~sb3_emix.EMIX`'s numeric arguments that cannot train.
+    The policy class of a policy argument; SB3 refuses the ``"MlpPolicy"`` string with Dict
+    observations but accepts the class.
 
-    :param learning_rate: a positive number, or a schedule (a callable of the remaining progress)
+    :param policy: a policy class or one of ``aliases``
+    :param aliases: the algorithm's ``policy_aliases``
+    :return: the class
+    """
+    if not isinstance(policy, str):
+        return policy
+    if policy not in aliases:
+        raise ValueError(f"Unknown policy {policy!r}; EMIX has {list(aliases)}")
+    return aliases[policy]
+
+
+def check_buffer_arguments(buffer_size: int, learning_starts: int, batch_size: int) -> None:
+    """
+    Refuse replay settings that cannot train.
+
     :param buffer_size: replay buffer capacity in episodes, at least 1
     :param learning_starts: episodes before the first gradient step, at least 0
     :param batch_size: episodes per gradient step, 1 to ``buffer_size``
-    :param gamma: discount factor in [0, 1]
-    :param beta: weight of the surprise term, at least 0
-    :param target_update_interval: collected episodes between target updates, at least 1
-    :param exploration_initial_eps: initial epsilon in [0, 1]
-    :param exploration_final_eps: final epsilon in [0, 1]
-    :param exploration_steps: joint steps of the epsilon schedule, at least 0
-    :param gradient_steps: gradient steps per ``train_freq``, at least 0
-    :param max_grad_norm: gradient-norm clip, above 0
     """
-    if not callable(learning_rate):
-        lr_ok = _number(learning_rate) and learning_rate > 0
-        _check("learning_rate", learning_rate, lr_ok, "> 0", "a constant, or a schedule of the remaining progress")
     _check("buffer_size", buffer_size, buffer_size >= 1, ">= 1", "replay buffer capacity in episodes")
     _check("batch_size", batch_size, batch_size >= 1, ">= 1", "episodes per gradient step")
     if batch_size > buffer_size:
@@ -62,8 +58,37 @@ def check_arguments(
             "episodes), so no gradient step could ever be taken: lower batch_size or raise buffer_size."
         )
     _check("learning_starts", learning_starts, learning_starts >= 0, ">= 0", "episodes before the first update")
+
+
+def check_update_arguments(
+    learning_rate: Any,
+    gamma: float,
+    beta: float,
+    max_grad_norm: float,
+    gradient_steps: int,
+    target_update_interval: int,
+) -> None:
+    """
+    Refuse update settings that cannot train.
+
+    :param learning_rate: a positive number, or a schedule (a callable of the remaining progress)
+    :param gamma: discount factor in [0, 1]
+    :param beta: weight of the surprise term, at least 0
+    :param max_grad_norm: gradient-norm clip, above 0
+    :param gradient_steps: gradient steps per ``train_freq``, at least 0
+    :param target_update_interval: collected episodes between target updates, at least 1
+    """
+    if not callable(learning_rate):
+        lr_ok = _number(learning_rate) and learning_rate > 0
+        _check("learning_rate", learning_rate, lr_ok, "> 0", "a constant, or a schedule of the remaining progress")
     _check("gamma", gamma, _number(gamma) and 0 <= gamma <= 1, "in [0, 1]", "the discount factor")
     _check("beta", beta, _number(beta) and beta >= 0, ">= 0", "weight of the surprise term; 0 disables it")
+    _check("max_grad_norm", max_grad_norm, _number(max_grad_norm) and max_grad_norm > 0, "> 0", "the gradient clip")
+    if gradient_steps < 0:
+        raise ValueError(
+            f"gradient_steps must be >= 0 (gradient steps per train_freq), got {gradient_steps}; "
+            "EMIX trains on whole episodes, so SB3's -1 ('one per collected step') has no meaning here."
+        )
     _check(
         "target_update_interval",
         target_update_interval,
@@ -71,6 +96,18 @@ def check_arguments(
         ">= 1",
         "collected episodes between target updates",
     )
+
+
+def check_exploration_arguments(
+    exploration_initial_eps: float, exploration_final_eps: float, exploration_steps: int
+) -> None:
+    """
+    Refuse an epsilon schedule that is not one.
+
+    :param exploration_initial_eps: initial epsilon in [0, 1]
+    :param exploration_final_eps: final epsilon in [0, 1]
+    :param exploration_steps: joint steps of the epsilon schedule, at least 0
+    """
     for name, eps in (
         ("exploration_initial_eps", exploration_initial_eps),
         ("exploration_final_eps", exploration_final_eps),
@@ -79,9 +116,56 @@ def check_arguments(
     _check(
         "exploration_steps", exploration_steps, exploration_steps >= 0, ">= 0", "joint steps of the epsilon schedule"
     )
-    if gradient_steps < 0:
-        raise ValueError(
-            f"gradient_steps must be >= 0 (gradient steps per train_freq), got {gradient_steps}; "
-            "EMIX trains on whole episodes, so SB3's -1 ('one per collected step') has no meaning here."
+
+
+def warn_if_budget_cannot_train(model: OffPolicyAlgorithm, budget: int, length: float | None) -> bool:
+    """
+    Warn (for the caller of ``learn``) when ``budget`` joint steps cannot fill the replay buffer
+    up to the first gradient step: a DQN user's ``learning_starts=1000`` would wait 25k steps
+    on 25-step episodes.
+
+    :param model: the algorithm (its ``batch_size``, ``learning_starts`` and replay buffer)
+    :param budget: joint steps this ``learn`` call will collect
+    :param length: joint steps per episode, if known
+    :return: whether it warned
+    """
+    first = max(model.batch_size, model.learning_starts)
+    missing = first - model.replay_buffer.size()
+    if missing <= 0 or model.gradient_steps == 0:
+        return False
+    # Every episode takes at least one step of one copy, so without a length budget >= missing may do.
+    estimate = budget if length is None else int(budget // length)
+    if estimate >= missing:
+        return False
+    if length is None:
+        made, advice, certainty = f"at most {estimate} episodes", "", "will"
+    else:
+        made = f"about {estimate} episodes of {length:g} steps"
+        advice = f" Raise total_timesteps to at least {math.ceil(missing * length)}, or lower them."
+        certainty = "will likely"
+    warnings.warn(
+        f"learn({budget}) {certainty} take no gradient step: the first needs {first} episodes in the replay "
+        f"buffer (max(batch_size={model.batch_size}, learning_starts={model.learning_starts}); it holds "
+        f"{model.replay_buffer.size()}), and {budget} joint steps make {made}. learning_starts and batch_size "
+        f"count episodes, not steps (unlike DQN).{advice}",
+        stacklevel=3,
+    )
+    return True
+
+
+def warn_if_no_gradient_step(model: OffPolicyAlgorithm) -> None:
+    """
+    Warn (for the caller of ``learn``) that ``learn`` took no gradient step because the replay
+    buffer never held enough episodes.
+
+    :param model: the algorithm (its ``batch_size``, ``learning_starts`` and replay buffer)
+    """
+    first = max(model.batch_size, model.learning_starts)
+    if model.gradient_steps > 0 and model.replay_buffer.size() < first:
+        warnings.warn(
+            f"learn() took no gradient step: the replay buffer holds {model.replay_buffer.size()} of the "
+            f"{first} episodes the first one needs (max(batch_size={model.batch_size}, learning_starts="
+            f"{model.learning_starts})). They count episodes, not steps (unlike DQN): train for longer or "
+            "lower them.",
+            stacklevel=3,
         )
-    _check("max_grad_norm", max_grad_norm, _number(max_grad_norm) and max_grad_norm > 0, "> 0", "the gradient clip")

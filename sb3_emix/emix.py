@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import math
 import pathlib
-import warnings
 from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
@@ -20,18 +19,19 @@ from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.agents import RNNAgent
-from sb3_emix.arguments import check_arguments
-from sb3_emix.buffers import EpisodeBatch, EpisodeReplayBuffer
-from sb3_emix.learner import OverlapLearning
-from sb3_emix.loss import LossSettings, emix_loss, gradient_steps
-from sb3_emix.policies import EMIXPolicy
-from sb3_emix.save_util import (
-    check_reading_supported,
-    check_structure_unchanged,
-    other_env_error,
-    read_saved_data,
-    saved_team_settings,
+from sb3_emix.arguments import (
+    check_buffer_arguments,
+    check_exploration_arguments,
+    check_update_arguments,
+    policy_class,
+    warn_if_budget_cannot_train,
+    warn_if_no_gradient_step,
 )
+from sb3_emix.buffers import EpisodeBatch, EpisodeReplayBuffer
+from sb3_emix.learner import OverlapLearning, check_device
+from sb3_emix.loss import LossSettings, emix_loss, gradient_step
+from sb3_emix.policies import EMIXPolicy
+from sb3_emix.save_util import CheckpointMixin
 from sb3_emix.utils import atomic_save, deferred_interrupt, derived_seed, reuse_freed_memory
 from sb3_emix.vec_env import as_team_vec_env, check_team_observation, team_env_settings
 
@@ -42,7 +42,7 @@ SelfEMIX = TypeVar("SelfEMIX", bound="EMIX")
 DEFAULT_LOG_INTERVAL = 250
 
 
-class EMIX(OffPolicyAlgorithm):
+class EMIX(CheckpointMixin, OffPolicyAlgorithm):
     """
     EMIX: QMIX with a Maxmin target over several target mixers and an energy-based surprise
     term in the TD target (Suri, Shi, Plataniotis, Lawryshyn, 2020,
@@ -141,27 +141,11 @@ class EMIX(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if isinstance(policy, str):
-            if policy not in self.policy_aliases:
-                raise ValueError(f"Unknown policy {policy!r}; EMIX has {list(self.policy_aliases)}")
-            # SB3 refuses the "MlpPolicy" string with Dict observations; the class is accepted.
-            policy = self.policy_aliases[policy]
-        check_arguments(
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            gamma,
-            beta,
-            target_update_interval,
-            exploration_initial_eps,
-            exploration_final_eps,
-            exploration_steps,
-            gradient_steps,
-            max_grad_norm,
-        )
-        if env is not None:
-            env = as_team_vec_env(env, n_envs, num_cpus, black_death, reward_aggregation)
+        policy = policy_class(policy, self.policy_aliases)
+        check_buffer_arguments(buffer_size, learning_starts, batch_size)
+        check_update_arguments(learning_rate, gamma, beta, max_grad_norm, gradient_steps, target_update_interval)
+        check_exploration_arguments(exploration_initial_eps, exploration_final_eps, exploration_steps)
+        env = None if env is None else as_team_vec_env(env, n_envs, num_cpus, black_death, reward_aggregation)
         super().__init__(
             policy,
             env,
@@ -186,24 +170,18 @@ class EMIX(OffPolicyAlgorithm):
         )
         self.beta = beta
         self.target_update_interval = target_update_interval
-        self.exploration_initial_eps = exploration_initial_eps
-        self.exploration_final_eps = exploration_final_eps
+        self.exploration_initial_eps, self.exploration_final_eps = exploration_initial_eps, exploration_final_eps
         self.exploration_steps = exploration_steps
-        self.max_grad_norm = max_grad_norm
-        self.overlap_learning = overlap_learning
+        self.max_grad_norm, self.overlap_learning = max_grad_norm, overlap_learning
         self.exploration_rate = exploration_initial_eps
         self._n_target_updates = 0
-        # Exploration draws from a generator of its own (saved with the model), so that methods
-        # given one seed explore alike until their policies differ.
+        # Its own generator (saved): methods given one seed explore alike until their policies differ.
         self._exploration_rng = np.random.default_rng(derived_seed(seed, "exploration"))
-        # What load() needs to rebuild the team env around a ParallelEnv; read from the env, its owner.
+        # What load() needs to rebuild the team env around a ParallelEnv, read from the env (its owner).
         self._team_env_settings = team_env_settings(self.env) if self.env is not None else {}
         # The policy owns its structure (as QRDQN's policy owns n_quantiles); read it back from there.
         self.policy_kwargs.update(
-            mixer=mixer,
-            n_target_mixers=n_target_mixers,
-            use_surprise=beta > 0,
-            surprise_update=surprise_update,
+            mixer=mixer, n_target_mixers=n_target_mixers, use_surprise=beta > 0, surprise_update=surprise_update
         )
         if _init_setup_model:
             self._setup_model()
@@ -260,9 +238,9 @@ class EMIX(OffPolicyAlgorithm):
     def _on_episode_end(self) -> None:
         """Target updates count collected episodes (``target_update_interval``)."""
         if self._episode_num % self.target_update_interval == 0:
-            # The targets copy the online weights as they are after the last round of steps. The
-            # first update fills every head, so the untrained initial mixer never enters the min;
-            # after it, one head in turn (round robin) takes each snapshot.
+            # The targets copy the online weights after the last round of steps. The first update
+            # fills every head, so the untrained initial mixer never enters the min; after it,
+            # one head in turn (round robin) takes each snapshot.
             self._sync_learner()
             m = self.n_target_mixers
             self.policy.update_targets(range(m) if self._n_target_updates == 0 else [self._n_target_updates % m])
@@ -284,36 +262,42 @@ class EMIX(OffPolicyAlgorithm):
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """
-        Take ``gradient_steps`` gradient steps on batches of ``batch_size`` episodes.
+        Take ``gradient_steps`` gradient steps on batches of ``batch_size`` episodes (with
+        ``overlap_learning``, start them in the learner process).
 
         :param gradient_steps: number of gradient steps
         :param batch_size: episodes per batch
         """
+        if self.overlap_learning:
+            self._train_in_background(gradient_steps, batch_size)
+            return
         self._sync_learner(take_optimizer=True)
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        batches = (self.replay_buffer.sample(batch_size) for _ in range(gradient_steps))
-        self._record_train_logs(self._gradient_steps(batches))
+        settings = self._loss_settings()
+        logs = []
+        for _ in range(gradient_steps):
+            batch = self.replay_buffer.sample(batch_size)
+            logs.append(gradient_step(self.policy, batch, settings, self._n_updates, self._count_update))
+        self._record_train_logs(logs)
 
     def _train_in_background(self, gradient_steps: int, batch_size: int) -> None:
         """
-        :meth:`train` in the learner process (``overlap_learning``): the batches are drawn now,
-        in order, and the acting copy of the agent takes the weights as they are now.
+        :meth:`train`'s steps as a round in the learner process; every reader of the weights
+        waits for it in :meth:`_sync_learner`.
 
         :param gradient_steps: number of gradient steps
         :param batch_size: episodes per batch
         """
         self._sync_learner()
-        if self._overlap is None:
-            self._overlap = OverlapLearning(self.policy)
-        self._overlap.drop_dead_process()
         self._update_learning_rate(self.policy.optimizer)
-        batches = [self.replay_buffer.sample(batch_size) for _ in range(gradient_steps)]
-        self._overlap.start_round(batches, self._loss_settings(), self._n_updates)
+        batches = (self.replay_buffer.sample(batch_size) for _ in range(gradient_steps))
+        self._overlap_learning().start_round(batches, self._loss_settings(), self._n_updates)
 
     def _sync_learner(self, take_optimizer: bool = False) -> None:
         """
-        Wait for the gradient steps running in the learner process, if any, and log them.
+        The guard of ``overlap_learning``: wait for the learner process's round in progress, if
+        any, and count and log its steps; called before the weights are read or changed.
 
         :param take_optimizer: also bring the optimizer's state back from the learner process
             (for saving, loading or training here)
@@ -326,24 +310,18 @@ class EMIX(OffPolicyAlgorithm):
             raise result.error
         self._record_train_logs(result.logs)
 
-    def _acting_agent(self) -> RNNAgent:
-        """The agent that acts in ``learn()``: the policy's, or its lagged copy under ``overlap_learning``."""
-        if not self.overlap_learning:
-            return self.policy.agent
+    def _overlap_learning(self) -> OverlapLearning:
+        """The learner process and acting copy of ``overlap_learning``, made on first use."""
         if self._overlap is None:
             self._overlap = OverlapLearning(self.policy)
-        return self._overlap.actor
+        return self._overlap
 
-    def _gradient_steps(self, batches: Iterable[EpisodeBatch]) -> list[dict[str, float]]:
-        """
-        One gradient step per batch (:func:`~sb3_emix.loss.gradient_steps`), counted in ``_n_updates``.
-
-        :param batches: sampled episodes
-        :return: each step's statistics
-        """
-        return gradient_steps(self.policy, batches, self._loss_settings(), self._n_updates, self._count_update)
+    def _acting_agent(self) -> RNNAgent:
+        """The agent that acts in ``learn()``: the policy's, or its lagged copy under ``overlap_learning``."""
+        return self._overlap_learning().actor if self.overlap_learning else self.policy.agent
 
     def _count_update(self) -> None:
+        """Count one gradient step, as part of its optimizer step."""
         self._n_updates += 1
 
     def _record_train_logs(self, logs: list[dict[str, float]]) -> None:
@@ -511,16 +489,12 @@ class EMIX(OffPolicyAlgorithm):
         :param progress_bar: show a progress bar (needs ``tqdm`` and ``rich``)
         :return: this model
         """
-        if self.overlap_learning and self.device.type != "cpu":
-            raise ValueError(
-                f"overlap_learning=True runs the gradient steps in a second process that shares the weights "
-                f"in CPU memory, so it needs device='cpu' (this model is on {self.device}). Set "
-                "model.overlap_learning = False to train on this device."
-            )
+        if self.overlap_learning:
+            check_device(self.device)
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
-        warned = self._warn_if_budget_cannot_train(total_timesteps - self.num_timesteps)
+        warned = warn_if_budget_cannot_train(self, total_timesteps - self.num_timesteps, self._episode_length())
         updates_before = self._n_updates
         # SB3's OffPolicyAlgorithm.learn, except: the buffer fills with whole episodes, so training
         # waits for max(batch_size, learning_starts) *episodes*, and with train_freq in episodes a
@@ -529,7 +503,6 @@ class EMIX(OffPolicyAlgorithm):
         if self.overlap_learning:
             # Acting starts from the weights as they are (set_parameters, load, an earlier learn).
             self._acting_agent().load_state_dict(self.policy.agent.state_dict())
-        train = self._train_in_background if self.overlap_learning else self.train
         try:
             while self.num_timesteps < total_timesteps:
                 rollout = self.collect_rollouts(
@@ -543,21 +516,13 @@ class EMIX(OffPolicyAlgorithm):
                     else:
                         steps = self.gradient_steps
                     if steps > 0:
-                        train(steps, self.batch_size)
+                        self.train(steps, self.batch_size)
         finally:
             # learn() returns (or raises) with every gradient step it started finished.
             self._sync_learner(take_optimizer=True)
         callback.on_training_end()
         if not warned and self._n_updates == updates_before and self.num_timesteps >= total_timesteps:
-            first = max(self.batch_size, self.learning_starts)
-            if self.gradient_steps > 0 and self.replay_buffer.size() < first:
-                warnings.warn(
-                    f"learn() took no gradient step: the replay buffer holds {self.replay_buffer.size()} of the "
-                    f"{first} episodes the first one needs (max(batch_size={self.batch_size}, learning_starts="
-                    f"{self.learning_starts})). They count episodes, not steps (unlike DQN): train for longer or "
-                    "lower them.",
-                    stacklevel=2,
-                )
+            warn_if_no_gradient_step(self)
         return self
 
     def _episode_length(self) -> float | None:
@@ -565,40 +530,6 @@ class EMIX(OffPolicyAlgorithm):
         if self.ep_info_buffer:
             return float(np.mean([info["l"] for info in self.ep_info_buffer]))
         return getattr(self.env, "max_episode_steps", None)
-
-    def _warn_if_budget_cannot_train(self, budget: int) -> bool:
-        """
-        Warn when ``budget`` joint steps cannot fill the replay buffer up to the first gradient step.
-
-        ``learning_starts`` and ``batch_size`` count episodes, unlike DQN's steps: a DQN user's
-        ``learning_starts=1000`` would wait 25k steps on 25-step episodes.
-
-        :param budget: joint steps this ``learn`` call will collect
-        :return: whether it warned
-        """
-        first = max(self.batch_size, self.learning_starts)
-        missing = first - self.replay_buffer.size()
-        if missing <= 0 or self.gradient_steps == 0:
-            return False
-        length = self._episode_length()
-        # Every episode takes at least one step of one copy, so without a length budget >= missing may do.
-        estimate = budget if length is None else int(budget // length)
-        if estimate >= missing:
-            return False
-        if length is None:
-            made, advice, certainty = f"at most {estimate} episodes", "", "will"
-        else:
-            made = f"about {estimate} episodes of {length:g} steps"
-            advice = f" Raise total_timesteps to at least {math.ceil(missing * length)}, or lower them."
-            certainty = "will likely"
-        warnings.warn(
-            f"learn({budget}) {certainty} take no gradient step: the first needs {first} episodes in the replay "
-            f"buffer (max(batch_size={self.batch_size}, learning_starts={self.learning_starts}); it holds "
-            f"{self.replay_buffer.size()}), and {budget} joint steps make {made}. learning_starts and batch_size "
-            f"count episodes, not steps (unlike DQN).{advice}",
-            stacklevel=3,
-        )
-        return True
 
     def _excluded_save_params(self) -> list[str]:
         # The rollout state belongs to the env's current episodes, which a load does not restore;
@@ -638,19 +569,6 @@ class EMIX(OffPolicyAlgorithm):
         self._sync_learner(take_optimizer=True)
         super().set_parameters(load_path_or_dict, exact_match, device)
 
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """
-        Load a replay buffer saved with :meth:`save_replay_buffer` (SB3's); the env's episodes in
-        progress, which a saved buffer does not hold, go on into the loaded one.
-
-        :param path: the pickle file
-        :param truncate_last_traj: unused (SB3's HER option)
-        """
-        current = self.replay_buffer
-        super().load_replay_buffer(path, truncate_last_traj)
-        if current is not None:
-            self.replay_buffer.continue_unfinished(current)
-
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
 
@@ -673,60 +591,3 @@ class EMIX(OffPolicyAlgorithm):
             super().save(path, exclude, include)
         else:
             atomic_save(path, lambda file: super(EMIX, self).save(file, exclude, include), "zip")
-
-    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """
-        Save the replay buffer as a pickle file, atomically (see :meth:`save`).
-
-        :param path: file path (``.pkl`` is appended when it has no suffix) or a file object
-        """
-        if isinstance(path, io.BufferedIOBase):
-            super().save_replay_buffer(path)
-        else:
-            atomic_save(path, lambda file: super(EMIX, self).save_replay_buffer(file), "pkl")
-
-    @classmethod
-    def load(
-        cls: type[SelfEMIX],
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: ParallelEnv | VecEnv | Any | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs: Any,
-    ) -> SelfEMIX:
-        """
-        Load a model saved with :meth:`save`; the env may be a ParallelEnv, which is wrapped with
-        the saved team settings and number of env copies (``n_envs=``, ``num_cpus=``,
-        ``black_death=``, ``reward_aggregation=`` in ``kwargs`` override them).
-
-        Settings that shape the networks (``n_target_mixers``, ``mixer``, ``surprise_update``, and
-        ``beta > 0`` on a model built without a surprise mixer) cannot change on load: they raise
-        ``ValueError``.
-
-        :param path: the saved zip file
-        :param env: the env to continue training or evaluating on (``None``: predict only)
-        :param device: where to load the networks
-        :param custom_objects: objects to replace on load (see SB3's ``load``)
-        :param print_system_info: print the saving and loading systems' info
-        :param force_reset: reset the env before the next ``learn``
-        :param kwargs: attributes to set on the loaded model
-        :return: the model
-        """
-        data = read_saved_data(path, custom_objects)
-        check_reading_supported(data, path)
-        check_structure_unchanged(data, kwargs, path)
-        # Env settings, not the model's: they shape the team env only.
-        team = saved_team_settings(data, kwargs)
-        n_envs, num_cpus = kwargs.pop("n_envs", data.get("n_envs", 1)), kwargs.pop("num_cpus", 0)
-        if env is not None and not isinstance(env, VecEnv):
-            env = as_team_vec_env(env, n_envs, num_cpus, **team)
-        if isinstance(path, io.BufferedIOBase):
-            path.seek(0)
-        try:
-            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        except ValueError as error:
-            if "spaces do not match" not in str(error):
-                raise
-            raise other_env_error(path, data, env) from error

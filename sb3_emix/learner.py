@@ -18,6 +18,7 @@ import functools
 import signal
 import traceback
 import weakref
+from collections.abc import Iterable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -26,7 +27,7 @@ import torch.multiprocessing as mp
 
 from sb3_emix.agents import RNNAgent
 from sb3_emix.buffers import EpisodeBatch
-from sb3_emix.loss import LossSettings, gradient_steps
+from sb3_emix.loss import LossSettings, gradient_step
 from sb3_emix.policies import EMIXPolicy
 from sb3_emix.utils import reuse_freed_memory
 
@@ -103,7 +104,8 @@ def _serve(connection: Any, policy: EMIXPolicy, threads: int) -> None:
             for group, learning_rate in zip(policy.optimizer.param_groups, learning_rates):
                 group["lr"] = learning_rate
             count = functools.partial(done.append, 1)
-            logs = gradient_steps(policy, to_torch(batches), LossSettings(*settings), n_updates, count)
+            batches, settings = to_torch(batches), LossSettings(*settings)
+            logs = [gradient_step(policy, batch, settings, n_updates + i, count) for i, batch in enumerate(batches)]
             connection.send(("done", logs))
         except BaseException as error:  # sent to the main process, which raises it
             details = "".join(traceback.format_exception(error))
@@ -251,6 +253,20 @@ class RoundResult(NamedTuple):
     error: BaseException | None
 
 
+def check_device(device: th.device) -> None:
+    """
+    Refuse ``overlap_learning`` on a device other than the CPU.
+
+    :param device: the model's device
+    """
+    if device.type != "cpu":
+        raise ValueError(
+            f"overlap_learning=True runs the gradient steps in a second process that shares the weights "
+            f"in CPU memory, so it needs device='cpu' (this model is on {device}). Set "
+            "model.overlap_learning = False to train on this device."
+        )
+
+
 class OverlapLearning:
     """
     Everything ``overlap_learning`` adds to an algorithm: the learner process, the acting copy
@@ -271,27 +287,24 @@ class OverlapLearning:
         # Whether the optimizer's state is the learner process's (newer than policy.optimizer's).
         self.holds_optimizer = False
 
-    def drop_dead_process(self) -> None:
+    def start_round(self, batches: Iterable[EpisodeBatch], settings: LossSettings, n_updates: int) -> None:
         """
-        Forget a learner process that died between rounds (the next round starts a new one); an
-        error if it held the newest optimizer state, which is lost with it.
+        Start a round of one gradient step per batch in the learner process (call after
+        :meth:`wait`). A process that died since the last round is replaced, unless it held the
+        newest optimizer state, which is lost with it: then this raises. The acting copy takes
+        the agent's weights as they are now, so the run does not depend on how the processes
+        are scheduled.
+
+        :param batches: the round's batches, drawn in order (after the dead process check)
+        :param settings: the algorithm's settings as they are now
+        :param n_updates: gradient steps taken so far
         """
         if self.process is not None and not self.process.alive:
             error, lost = self.process.died(), self.holds_optimizer
             self.process, self.holds_optimizer = None, False
             if lost:
                 raise error
-
-    def start_round(self, batches: list[EpisodeBatch], settings: LossSettings, n_updates: int) -> None:
-        """
-        Start a round of gradient steps in the learner process (started on first use). The
-        acting copy takes the agent's weights as they are now, so the run does not depend on how
-        the processes are scheduled.
-
-        :param batches: the round's batches, drawn in order by the main process
-        :param settings: the algorithm's settings as they are now
-        :param n_updates: gradient steps taken so far
-        """
+        batches = list(batches)
         self.actor.load_state_dict(self.policy.agent.state_dict())
         if self.process is None:
             self.process = LearnerProcess(self.policy)

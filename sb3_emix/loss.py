@@ -8,7 +8,7 @@ process of ``overlap_learning`` calls the same functions with nothing else to fi
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch as th
@@ -201,60 +201,55 @@ def emix_loss(
     return loss, stats
 
 
-def gradient_steps(
+def gradient_step(
     policy: EMIXPolicy,
-    batches: Iterable[EpisodeBatch],
+    batch: EpisodeBatch,
     settings: LossSettings,
     n_updates: int,
     on_update: Callable[[], None],
-) -> list[dict[str, float]]:
+) -> dict[str, float]:
     """
-    One gradient step per batch.
+    One gradient step on one batch; a step that does not reach the optimizer (refused, or any
+    exception or Ctrl-C before it) leaves the model as it was, the scaled statistics included.
 
     :param policy: the policy to train (its optimizer steps)
-    :param batches: sampled episodes
+    :param batch: sampled episodes
     :param settings: gamma, beta and the gradient clip
-    :param n_updates: gradient steps taken before these, for error messages
-    :param on_update: called right after each optimizer step, as part of it: a Ctrl-C lands
+    :param n_updates: gradient steps taken before this one, for error messages
+    :param on_update: called right after the optimizer step, as part of it: a Ctrl-C lands
         before both or after both, so the caller's update count always matches the weights
-    :return: each step's statistics
+    :return: the step's statistics
     """
-    logs: list[dict[str, float]] = []
     scale = policy.surprise_scale if policy.use_surprise else None
-    for batch in batches:
-        # A step that does not reach the optimizer (refused, or any exception or Ctrl-C before
-        # it) leaves the model as it was, the scaled reading's statistics included.
-        saved = None if scale is None else scale.snapshot()
-        try:
-            policy.optimizer.zero_grad(set_to_none=True)
-            n_real = batch.mask.sum()
-            totals: dict[str, th.Tensor] = {}
-            # Long episodes (RWARE: 500 steps) go through in chunks of whole episodes, each loss
-            # divided by the whole batch's n_real: the gradients add up to the whole batch's, and
-            # activation memory stays bounded.
-            chunks = list(batch.chunks(MAX_ROWS_PER_CHUNK))
-            # The scaled reading's statistics are the whole batch's, updated once per step.
-            whole = len(chunks) == 1 or scale is None
-            if not whole:
-                update_scale_over_chunks(policy, chunks)
-            for chunk in chunks:
-                loss, stats = emix_loss(policy, chunk, settings, n_real, update_statistics=whole)
-                loss.backward()
-                for key, value in stats.items():
-                    totals[key] = totals.get(key, 0.0) + value
-            values = batch_statistics(totals)
-            grad_norm = th.nn.utils.clip_grad_norm_(policy.online_parameters, settings.max_grad_norm)
-            raise_if_non_finite(values, grad_norm, n_updates + len(logs))
-            with deferred_interrupt():
-                saved = None  # from here the step is taken whole: the statistics belong to it
-                policy.optimizer.step()
-                on_update()
-        except BaseException:
-            if saved is not None:
-                scale.restore(saved)
-            raise
-        logs.append({**values, "grad_norm": float(grad_norm)})
-    return logs
+    saved = None if scale is None else scale.snapshot()
+    try:
+        policy.optimizer.zero_grad(set_to_none=True)
+        n_real = batch.mask.sum()
+        totals: dict[str, th.Tensor] = {}
+        # Long episodes go through in chunks of whole episodes, each loss divided by the whole
+        # batch's n_real: the gradients add up to the whole batch's, memory stays bounded.
+        chunks = list(batch.chunks(MAX_ROWS_PER_CHUNK))
+        # The scaled statistics are the whole batch's, updated once per step.
+        whole = len(chunks) == 1 or scale is None
+        if not whole:
+            update_scale_over_chunks(policy, chunks)
+        for chunk in chunks:
+            loss, stats = emix_loss(policy, chunk, settings, n_real, update_statistics=whole)
+            loss.backward()
+            for key, value in stats.items():
+                totals[key] = totals.get(key, 0.0) + value
+        values = batch_statistics(totals)
+        grad_norm = th.nn.utils.clip_grad_norm_(policy.online_parameters, settings.max_grad_norm)
+        raise_if_non_finite(values, grad_norm, n_updates)
+        with deferred_interrupt():
+            saved = None  # from here the step is taken whole: the statistics belong to it
+            policy.optimizer.step()
+            on_update()
+    except BaseException:
+        if saved is not None:
+            scale.restore(saved)
+        raise
+    return {**values, "grad_norm": float(grad_norm)}
 
 
 def batch_statistics(totals: dict[str, th.Tensor]) -> dict[str, float]:

@@ -1,23 +1,28 @@
-"""Reading EMIX checkpoints: what a saved model holds, what a load may change, and clear errors.
+"""EMIX checkpoints: what a saved model holds, what a load may change, and clear errors.
 
 SB3's ``save_util`` does the zip format; this module holds what EMIX adds on top (as SB3 keeps
 its checks out of ``DQN``): the error for a corrupt or missing file, for a reading of the
-surprise term that is no longer supported, for settings that shape the networks, and the saved
-team settings.
+surprise term that is no longer supported, for settings that shape the networks, the saved
+team settings, and :class:`CheckpointMixin`, EMIX's ``load`` and replay-buffer saving.
 """
 
 from __future__ import annotations
 
 import io
 import pathlib
-from typing import Any
+from typing import Any, TypeVar
 
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.surprise import REMOVED_SURPRISE_UPDATES, removed_reading_message
-from sb3_emix.vec_env import TEAM_SETTINGS, describe_team_space
+from sb3_emix.utils import atomic_save
+from sb3_emix.vec_env import TEAM_SETTINGS, as_team_vec_env, describe_team_space
 
 CheckpointPath = str | pathlib.Path | io.BufferedIOBase
+SelfAlgorithm = TypeVar("SelfAlgorithm", bound=BaseAlgorithm)
 # Policy settings fixed when its networks are built: a load cannot change them.
 STRUCTURE_SETTINGS = ("n_target_mixers", "mixer", "surprise_update")
 
@@ -84,13 +89,16 @@ def check_structure_unchanged(data: dict[str, Any], kwargs: dict[str, Any], path
 
 def saved_team_settings(data: dict[str, Any], kwargs: dict[str, Any]) -> dict[str, Any]:
     """
-    The team settings to rebuild a checkpoint's team env with: those saved, overridden by ``kwargs``.
+    The settings to rebuild a checkpoint's team env with: the saved team settings and number of
+    env copies, overridden by ``kwargs``. They are env settings, not the model's, so they are
+    taken out of ``kwargs`` whether or not an env is rebuilt.
 
     :param data: the checkpoint's saved attributes
-    :param kwargs: the keyword arguments given to ``load`` (the team settings are taken out)
+    :param kwargs: the keyword arguments given to ``load`` (the env settings are taken out)
     :return: keyword arguments of :func:`~sb3_emix.make_team_vec_env`
     """
-    team = dict(data.get("_team_env_settings", {}))
+    team = {"n_envs": kwargs.pop("n_envs", data.get("n_envs", 1)), "num_cpus": kwargs.pop("num_cpus", 0)}
+    team.update(data.get("_team_env_settings", {}))
     team.update({k: kwargs.pop(k) for k in TEAM_SETTINGS if k in kwargs})
     return team
 
@@ -110,3 +118,81 @@ def other_env_error(path: CheckpointPath, data: dict[str, Any], env: Any) -> Val
         f"{describe_team_space(env.observation_space, env.action_space)}. Load it with the env it "
         "was trained on (same agents, observation and action sizes), or without an env to predict."
     )
+
+
+class CheckpointMixin:
+    """
+    EMIX's ``load``, ``save_replay_buffer`` and ``load_replay_buffer`` on top of SB3's (the
+    class comes before SB3's algorithm class in the bases): clear errors on load, the team env
+    rebuilt around a ParallelEnv, atomic replay-buffer files, and a loaded buffer that takes over
+    the episodes in progress.
+    """
+
+    def save_replay_buffer(self, path: CheckpointPath) -> None:
+        """
+        Save the replay buffer as a pickle file, atomically: it is written beside ``path`` and
+        renamed over it when complete, so an interrupted save never destroys the previous file.
+
+        :param path: file path (``.pkl`` is appended when it has no suffix) or a file object
+        """
+        if isinstance(path, io.BufferedIOBase):
+            super().save_replay_buffer(path)
+        else:
+            atomic_save(path, lambda file: super(CheckpointMixin, self).save_replay_buffer(file), "pkl")
+
+    def load_replay_buffer(self, path: CheckpointPath, truncate_last_traj: bool = True) -> None:
+        """
+        Load a replay buffer saved with :meth:`save_replay_buffer` (SB3's); the env's episodes in
+        progress, which a saved buffer does not hold, go on into the loaded one.
+
+        :param path: the pickle file
+        :param truncate_last_traj: unused (SB3's HER option)
+        """
+        current = self.replay_buffer
+        super().load_replay_buffer(path, truncate_last_traj)
+        if current is not None:
+            self.replay_buffer.continue_unfinished(current)
+
+    @classmethod
+    def load(
+        cls: type[SelfAlgorithm],
+        path: CheckpointPath,
+        env: Any | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfAlgorithm:
+        """
+        Load a model saved with ``save``; the env may be a ParallelEnv, which is wrapped with
+        the saved team settings and number of env copies (``n_envs=``, ``num_cpus=``,
+        ``black_death=``, ``reward_aggregation=`` in ``kwargs`` override them).
+
+        Settings that shape the networks (``n_target_mixers``, ``mixer``, ``surprise_update``, and
+        ``beta > 0`` on a model built without a surprise mixer) cannot change on load: they raise
+        ``ValueError``.
+
+        :param path: the saved zip file
+        :param env: the env to continue training or evaluating on (``None``: predict only)
+        :param device: where to load the networks
+        :param custom_objects: objects to replace on load (see SB3's ``load``)
+        :param print_system_info: print the saving and loading systems' info
+        :param force_reset: reset the env before the next ``learn``
+        :param kwargs: attributes to set on the loaded model
+        :return: the model
+        """
+        data = read_saved_data(path, custom_objects)
+        check_reading_supported(data, path)
+        check_structure_unchanged(data, kwargs, path)
+        team = saved_team_settings(data, kwargs)
+        if env is not None and not isinstance(env, VecEnv):
+            env = as_team_vec_env(env, **team)
+        if isinstance(path, io.BufferedIOBase):
+            path.seek(0)
+        try:
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except ValueError as error:
+            if "spaces do not match" not in str(error):
+                raise
+            raise other_env_error(path, data, env) from error

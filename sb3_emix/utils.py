@@ -49,9 +49,8 @@ def reuse_freed_memory() -> bool:
     handing them back to the OS and taking fresh zeroed pages on the next allocation.
 
     A gradient step allocates and frees the same megabyte-sized tensors every time; with glibc's
-    defaults each of them comes back as new pages: on a 2-core VM, about 4,800 page faults and
-    15 ms of system time per EMIX step of 32 episodes, and next to none after this call
-    (docs/performance.md). The price is that the process's resident memory stays at its
+    defaults each of them comes back as new, zeroed pages (the cost is in docs/performance.md,
+    "Memory"). The price is that the process's resident memory stays at its
     peak. It is process-wide and lasts for the life of the process; :meth:`EMIX.learn` calls it
     on the CPU, and the learner process of ``overlap_learning`` at its start. Calls after the
     first do nothing. Settings the environment gives glibc's malloc win: with any ``MALLOC_*_``

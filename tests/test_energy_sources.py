@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
-from conftest import toy_model
+from conftest import toy_model, train_on
 from stable_baselines3.common.callbacks import BaseCallback
 from test_reference_loss import BETA, model_for, synthetic_batch
 from toy_env import ToyEnv
@@ -118,7 +118,7 @@ def test_an_exception_before_the_optimizer_step_leaves_the_statistics_and_weight
 
     monkeypatch.setattr(th.nn.utils, "clip_grad_norm_", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        model._gradient_steps([model.replay_buffer.sample(4)])
+        train_on(model, model.replay_buffer.sample(4))
     assert model._n_updates == n_updates
     for key, value in scale.state_dict().items():
         assert th.equal(value, statistics[key]), key

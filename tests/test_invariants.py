@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch as th
-from conftest import toy_model
+from conftest import toy_model, train_on
 from toy_env import ToyEnv
 
 
@@ -75,7 +75,7 @@ def test_a_step_whose_gradient_exceeds_max_grad_norm_moves_by_the_clipped_gradie
     grads = [th.zeros_like(p) if g is None else g for g, p in zip(grads, policy.online_parameters)]
     norm = th.sqrt(sum((g**2).sum() for g in grads))
     assert norm > 10 * model.max_grad_norm
-    model._gradient_steps([batch])
+    train_on(model, batch)
     scale = model.max_grad_norm / (norm + 1e-6)  # torch's clip_grad_norm_ divides by norm + 1e-6
     for p, b, g in zip(policy.online_parameters, before, grads):
         th.testing.assert_close(p.detach(), b - 0.1 * scale * g, rtol=1e-5, atol=1e-8)

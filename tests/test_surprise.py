@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
-from conftest import toy_model
+from conftest import toy_model, train_on
 from test_reference_loss import BETA, model_for, synthetic_batch
 from toy_env import ToyEnv
 
@@ -107,8 +107,8 @@ def test_the_statistics_are_saved_and_a_loaded_model_continues_as_the_original(t
     for key, value in scale.state_dict().items():
         assert th.equal(value, loaded.policy.surprise_scale.state_dict()[key]), key
     batch = model.replay_buffer.sample(4)
-    model._gradient_steps([batch])
-    loaded._gradient_steps([batch])
+    train_on(model, batch)
+    train_on(loaded, batch)
     for key, value in model.policy.state_dict().items():
         assert th.equal(value, loaded.policy.state_dict()[key]), key
 
