@@ -56,7 +56,7 @@ def run_scores(rows: Sequence[dict], budget: int = BUDGET) -> dict[tuple[str, st
 
 def interval(values: Sequence[float], signed: bool = True) -> str:
     """``mean [low, high]`` of the 95% t-interval, in points (with signs for differences)."""
-    if not values:
+    if len(values) == 0:
         return ""
     mean, half = mean_ci95(list(values))
     form = "+.1f" if signed else ".1f"
@@ -130,7 +130,8 @@ def compare_map(rows: Sequence[dict], task: str, methods: Sequence[str], pairs: 
         text = " | ".join("" if c is None else f"{c[0]:.1f} ({c[1]:.1f})" for c in cells)
         print(f"| {method} | {text} | {interval(finals[method], False)} | {interval([c[1] for c in done], False)} |")
     state = map_state(finals)
-    print(f"\n(each cell: final win rate % (AUC %)); the map is {state}\n")
+    complete = all(len(v) == len(SEEDS) for v in finals.values())
+    print(f"\n(each cell: final win rate % (AUC %)); the map is {state}{'' if complete else ' so far'}\n")
     print("| difference | seeds | final: mean [95% CI] | Wilcoxon p | AUC: mean [95% CI] | verdict |")
     print("|---|---:|---|---:|---|---|")
     for first, second in pairs:
