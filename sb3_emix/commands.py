@@ -281,12 +281,12 @@ def train(args: argparse.Namespace) -> int:
         n_updates=model._n_updates,
         untrained_win_rate=untrained.win_rate,
         trained_win_rate=trained.win_rate,
-        wall_time_s=round(time.perf_counter() - start + (earlier.wall_time_s or 0 if earlier else 0), 2),
+        wall_time_s=round(time.perf_counter() - start + (earlier and earlier.wall_time_s or 0), 2),
         settings_source=settings_source,
         env_module=env_module(spec),
         overlap_learning=overlap,
         gif=None if gif is None else gif.name,
-        command=shlex.join(["sb3-emix", *sys.argv[1:]]) if args.argv is None else shlex.join(["sb3-emix", *args.argv]),
+        command=shlex.join(["sb3-emix", *(sys.argv[1:] if args.argv is None else args.argv)]),
         settings=jsonable(
             {
                 "env_kwargs": env_kwargs,
