@@ -108,6 +108,53 @@ def smax_preset(map_name: str) -> dict[str, Any]:
     }
 
 
+# mpe2's other cooperative tasks: every agent receives the same reward, so the team reward is
+# that reward ("mean"). The env, its keyword arguments and what the task asks of the team.
+MPE2_COOPERATIVE: dict[str, tuple[str, dict[str, Any], str]] = {
+    "simple_reference": (
+        "sb3_emix.envs:mpe2_env",
+        {"task": "simple_reference", "local_ratio": 0.0},
+        "2 agents, each knows the other's goal landmark and must tell it (10 words) while moving to its own",
+    ),
+    "simple_speaker_listener": (
+        "sb3_emix.envs:simple_speaker_listener",
+        {},
+        "a speaker that sees the goal's colour and a listener that must reach it (spaces padded to one)",
+    ),
+    "simple_formation": (
+        "sb3_emix.envs:mpe2_env",
+        {"task": "simple_formation", "N": 4},
+        "4 agents must stand on a circle of radius 0.5 around a landmark",
+    ),
+    "simple_line": (
+        "sb3_emix.envs:mpe2_env",
+        {"task": "simple_line", "N": 4},
+        "4 agents must spread evenly along a line between two landmarks",
+    ),
+}
+
+
+def mpe2_cooperative_preset(name: str, env: str, env_kwargs: dict[str, Any], task: str) -> dict[str, Any]:
+    """
+    The preset of one of mpe2's cooperative tasks (:data:`MPE2_COOPERATIVE`): EMIX's defaults,
+    25-step episodes, the shared reward as the team reward, 100k steps.
+
+    :param name: the preset's name, mpe2's task name
+    :param env: the env's ``module:callable``
+    :param env_kwargs: its keyword arguments besides the episode length and discrete actions
+    :param task: what the task asks of the team, for the description
+    :return: the preset
+    """
+    return {
+        "env": env,
+        "env_kwargs": {**env_kwargs, "max_cycles": 25, "continuous_actions": False},
+        "team_kwargs": {"reward_aggregation": "mean"},
+        "model_kwargs": {},
+        "timesteps": 100_000,
+        "description": f"MPE {name}: {task}; 25-step episodes, shared reward. The paper's defaults; untuned.",
+    }
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     "simple_spread": {
         "env": "sb3_emix.envs:simple_spread",
@@ -123,6 +170,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "not convergence."
         ),
     },
+    **{name: mpe2_cooperative_preset(name, *spec) for name, spec in MPE2_COOPERATIVE.items()},
     "lbf-8x8-2p-2f-coop": {
         "env": "sb3_emix.envs:LBFParallelEnv",
         "env_kwargs": {"env_id": "Foraging-8x8-2p-2f-coop-v3"},

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from sb3_emix.envs import LBFParallelEnv, MatrixGameEnv, RwareParallelEnv, climbing_game, penalty_game
+from sb3_emix.envs import (
+    LBFParallelEnv,
+    MatrixGameEnv,
+    RwareParallelEnv,
+    climbing_game,
+    penalty_game,
+    simple_speaker_listener,
+)
 
 
 def _lbf(**kwargs):
@@ -27,6 +34,7 @@ ENV_FACTORIES = {
     "lbf": lambda: _lbf(max_episode_steps=20),
     "lbf_partial_obs": lambda: _lbf(env_id="Foraging-2s-8x8-3p-2f-v3", max_episode_steps=20),
     "rware": lambda: _rware(max_steps=20),
+    "speaker_listener": lambda: simple_speaker_listener(max_cycles=25, continuous_actions=False),
 }
 
 
@@ -57,7 +65,9 @@ def test_parallel_api_and_spaces(name):
     _check_obs_and_state(env, _run(env, 1)[0])
 
 
-@pytest.mark.parametrize("name", ENV_FACTORIES)
+# mpe2 pickles an env as its constructor arguments (EzPickle), so a pickled env starts unreset:
+# only the adapters of this package are checked mid-episode.
+@pytest.mark.parametrize("name", [name for name in ENV_FACTORIES if name != "speaker_listener"])
 def test_cloudpickle_round_trip(name):
     env = cloudpickle.loads(cloudpickle.dumps(ENV_FACTORIES[name]()))
     env.reset(seed=3)
@@ -204,3 +214,25 @@ def test_mpe2_name_lookup_takes_the_newest_version_present(tmp_path, monkeypatch
     assert mpe2_module_name("simple_spread") == "mpe2.simple_spread_v3"
     with pytest.raises(ValueError, match="no task 'simple_sprea'.*simple_spread, simple_tag"):
         mpe2_module_name("simple_sprea")
+
+
+def test_speaker_listener_pads_the_speaker_and_masks_its_padded_actions():
+    env = simple_speaker_listener(max_cycles=25, continuous_actions=False)
+    obs, infos = env.reset(seed=0)
+    assert {a: o.shape for a, o in obs.items()} == {"speaker_0": (11,), "listener_0": (11,)}
+    assert not obs["speaker_0"][3:].any()  # the speaker's 3 observations, then zeros
+    for info in [infos, _run(env, 3)[4]]:
+        assert info["speaker_0"]["action_mask"].tolist() == [1, 1, 1, 0, 0]
+        assert info["listener_0"]["action_mask"].all()
+
+
+def test_emix_never_takes_the_speakers_padded_actions():
+    from sb3_emix import EMIX, make_team_vec_env
+
+    env = make_team_vec_env(lambda: simple_speaker_listener(max_cycles=25, continuous_actions=False), n_envs=2)
+    model = EMIX("MlpPolicy", env, seed=0, device="cpu", learning_starts=10_000)
+    obs = env.reset()
+    for _ in range(100):  # epsilon is 1 before learning_starts: the actions are random
+        actions, _ = model.predict(obs, deterministic=False)
+        assert (actions[:, 0] < 3).all()
+        obs, *_ = env.step(actions)

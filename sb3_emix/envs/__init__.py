@@ -7,7 +7,7 @@ jaxmarl too (``pip install -e ".[smax]"``); they are imported only when an env i
 
 from sb3_emix.envs.lbf import LBFParallelEnv
 from sb3_emix.envs.matrix_games import MatrixGameEnv, climbing_game, penalty_game
-from sb3_emix.envs.mpe import mpe2_env, mpe2_module, mpe2_module_name, simple_spread
+from sb3_emix.envs.mpe import mpe2_env, mpe2_module, mpe2_module_name, simple_speaker_listener, simple_spread
 from sb3_emix.envs.rware import RwareParallelEnv
 from sb3_emix.envs.smax import SMAXVecEnv, smax, smax_maps
 
@@ -21,6 +21,7 @@ __all__ = [
     "mpe2_module",
     "mpe2_module_name",
     "penalty_game",
+    "simple_speaker_listener",
     "simple_spread",
     "smax",
     "smax_maps",

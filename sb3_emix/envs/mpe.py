@@ -17,6 +17,9 @@ import re
 from types import ModuleType
 from typing import Any
 
+import numpy as np
+import supersuit
+from pettingzoo.utils import BaseParallelWrapper
 from pettingzoo.utils.env import ParallelEnv
 
 
@@ -71,3 +74,57 @@ def simple_spread(**kwargs: Any) -> ParallelEnv:
     :return: the env
     """
     return mpe2_env("simple_spread", **kwargs)
+
+
+class _RealActionMask(BaseParallelWrapper):
+    """
+    Marks in ``infos[agent]["action_mask"]`` the actions an agent had before SuperSuit padded its
+    action space, so that the padding (which SuperSuit maps to action 0) is never chosen.
+
+    :param env: the padded env
+    :param n_actions: each agent's number of actions before padding
+    """
+
+    def __init__(self, env: ParallelEnv, n_actions: dict[str, int]) -> None:
+        super().__init__(env)
+        padded = max(n_actions.values())
+        self._masks = {agent: (np.arange(padded) < n).astype(np.int8) for agent, n in n_actions.items()}
+
+    def _with_masks(self, infos: dict[str, dict]) -> dict[str, dict]:
+        return {agent: {**info, "action_mask": self._masks[agent]} for agent, info in infos.items()}
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Reset and mask the padded actions (see the class docstring).
+
+        :param seed: the env's seed
+        :param options: the env's reset options
+        :return: observations and infos
+        """
+        obs, infos = self.env.reset(seed=seed, options=options)
+        return obs, self._with_masks(infos)
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        """Step and mask the padded actions (see the class docstring).
+
+        :param actions: one action per live agent
+        :return: observations, rewards, terminations, truncations and infos
+        """
+        obs, rewards, terminations, truncations, infos = self.env.step(actions)
+        return obs, rewards, terminations, truncations, self._with_masks(infos)
+
+
+def simple_speaker_listener(**kwargs: Any) -> ParallelEnv:
+    """
+    MPE simple_speaker_listener with one observation size and one action space for both agents.
+
+    The speaker (3 observations, 3 actions) and the listener (11 observations, 5 actions) share the
+    agent network, so SuperSuit pads the speaker's observation with zeros and its action space to
+    5; its two padded actions are masked (``infos[agent]["action_mask"]``).
+
+    :param kwargs: keyword arguments of ``parallel_env`` (``max_cycles``, ``continuous_actions``, ...)
+    :return: the env
+    """
+    env = mpe2_env("simple_speaker_listener", **kwargs)
+    n_actions = {agent: int(env.action_space(agent).n) for agent in env.possible_agents}
+    env = supersuit.pad_action_space_v0(supersuit.pad_observations_v0(env))
+    return _RealActionMask(env, n_actions)
