@@ -357,6 +357,23 @@ def _record_run(model: EMIX, spec: str, env_kwargs: dict[str, Any], out_dir: Pat
     return recordings[0].paths[0]
 
 
+def _recording_name(model_path: str | Path) -> str:
+    """
+    What the recordings of a model are named after: its run folder, and the file where it is not
+    train's ``model.zip`` (``runs/emix_seed0/model.zip`` -> ``emix_seed0``, ``.../best.zip`` ->
+    ``emix_seed0_best``), so that two runs recorded into one folder never overwrite each other.
+
+    :param model_path: the model file, with or without ``.zip``
+    :return: the first part of the recordings' names
+    """
+    path = Path(model_path).resolve()
+    stem = path.stem if path.suffix == ".zip" else path.name
+    folder = path.parent.name
+    if not folder:
+        return stem
+    return folder if stem == "model" else f"{folder}_{stem}"
+
+
 def record_command(args: argparse.Namespace) -> int:
     """
     ``sb3-emix record``: greedy episodes of a saved model as GIF (and MP4 with imageio-ffmpeg).
@@ -368,7 +385,7 @@ def record_command(args: argparse.Namespace) -> int:
     model = _load_model(args, env=None)
     _, spec, env_kwargs = _resolve_env(args)
     env = _recording_env(spec, env_kwargs)
-    stem = Path(args.output) / Path(args.model).stem
+    stem = Path(args.output) / _recording_name(args.model)
     try:
         recordings = record(model, env, stem, n_episodes=args.episodes, seed=args.seed, fps=args.fps)
     except RecordError as error:

@@ -26,7 +26,8 @@ class Recording(NamedTuple):
     :param paths: the files written (GIF, and MP4 where imageio-ffmpeg is installed)
     :param team_return: the episode's team return
     :param n_frames: frames written: one per step, each showing what the step's actions were taken on,
-        captioned with the step and the return so far
+        captioned with the step and the return up to and including its reward (the last frame's
+        is the episode's return, as in the file name)
     """
 
     paths: list[Path]
@@ -49,6 +50,11 @@ def _frame(team_env: Any) -> np.ndarray:
             f"{team_env.get_attr('metadata', indices=[0])[0].get('render_modes', [])})"
         )
     return frame
+
+
+def _shown(team_return: float) -> str:
+    """The return as the captions and the file names write it, so that the two always agree."""
+    return f"{team_return:.2f}"
 
 
 def _captioned(frame: np.ndarray, text: str) -> np.ndarray:
@@ -96,14 +102,15 @@ def record(
             # Copy 0 is recorded (a team VecEnv such as SMAX's may step several).
             frames, total, state, start, done = [], 0.0, None, np.ones(team_env.num_envs, dtype=bool), False
             while not done:
-                frames.append(
-                    _captioned(_frame(team_env), f"episode {episode}  step {len(frames)}  return {total:.2f}")
-                )
+                scene = _frame(team_env)
                 actions, state = model.predict(obs, state, episode_start=start, deterministic=True)
-                # At an episode end the VecEnv resets: obs is then the next episode's first.
+                # At an episode end the VecEnv resets: obs is then the next episode's first, and
+                # the terminal scene is gone, so the last frame is the scene of the last actions.
                 obs, rewards, dones, _ = team_env.step(actions)
                 total, done, start = total + float(rewards[0]), bool(dones[0]), dones
-            name = f"{stem.name}_episode{episode}_return{total:.2f}"
+                # Captioned once the step's reward is in: the last frame shows the episode's return.
+                frames.append(_captioned(scene, f"episode {episode}  step {len(frames)}  return {_shown(total)}"))
+            name = f"{stem.name}_episode{episode}_return{_shown(total)}"
             paths = [stem.with_name(name + ".gif")]
             iio.imwrite(paths[0], np.stack(frames), extension=".gif", duration=int(1000 / fps), loop=0)
             if mp4:

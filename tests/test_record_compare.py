@@ -10,10 +10,10 @@ import pytest
 from conftest import spread_env
 from toy_env import ToyEnv
 
-from sb3_emix import EMIX
+from sb3_emix import EMIX, make_team_vec_env
 from sb3_emix.cli import main
 from sb3_emix.compare import compare, comparison_table, scores_from_run_folders
-from sb3_emix.record import RecordError, record
+from sb3_emix.record import RecordError, _captioned, record
 
 
 def spread_model(tmp_path):
@@ -43,14 +43,63 @@ def test_an_env_without_rgb_array_gets_a_one_line_message(tmp_path):
     assert not list(tmp_path.glob("*.gif"))
 
 
-def test_record_command_writes_the_episodes(tmp_path, capsys):
-    spread_model(tmp_path)
-    argv = ["record", str(tmp_path / "model.zip"), "--env", "sb3_emix.envs:simple_spread"]
+def test_the_last_frame_shows_the_return_in_the_file_name(tmp_path):
+    model = spread_model(tmp_path)
+    recording = record(model, spread_env(max_cycles=6, render_mode="rgb_array"), tmp_path / "m")[0]
+    last = iio.imread(recording.paths[0])[-1]
+    # The caption strip depends only on the text and the width, and survives the GIF unchanged.
+    blank = np.zeros((1, last.shape[1], 3), dtype=np.uint8)
+    shown = recording.paths[0].name.removeprefix("m_episode0_return").removesuffix(".gif")
+    assert shown == f"{recording.team_return:.2f}"
+    caption = _captioned(blank, f"episode 0  step 5  return {shown}")[:18]
+    assert np.array_equal(last[:18, :, :3], caption)
+
+
+def record_argv(model: str, output) -> list[str]:
     env_kwargs = '{"N": 3, "local_ratio": 0.0, "max_cycles": 4, "continuous_actions": false}'
-    assert main([*argv, "--env-kwargs", env_kwargs, "--episodes", "2", "--output", str(tmp_path / "v")]) == 0
-    gifs = sorted((tmp_path / "v").glob("model_episode*_return*.gif"))
+    argv = ["record", model, "--env", "sb3_emix.envs:simple_spread", "--env-kwargs", env_kwargs]
+    return [*argv, "--episodes", "2", "--output", str(output)]
+
+
+def test_record_command_writes_the_episodes(tmp_path, capsys):
+    (tmp_path / "emix_seed0").mkdir()
+    spread_model(tmp_path / "emix_seed0")
+    assert main(record_argv(str(tmp_path / "emix_seed0" / "model.zip"), tmp_path / "v")) == 0
+    gifs = sorted((tmp_path / "v").glob("emix_seed0_episode*_return*.gif"))
     assert len(gifs) == 2 and all(iio.imread(g).shape[0] == 4 for g in gifs)
     assert "over 4 steps" in capsys.readouterr().out
+
+
+def test_recordings_of_two_runs_into_one_folder_keep_apart(tmp_path):
+    # The same weights in two run folders play the same episodes: only the names can tell them apart.
+    for run in ("qmix_seed0", "emix_seed0"):
+        (tmp_path / run).mkdir()
+        spread_model(tmp_path / run)
+    (tmp_path / "emix_seed0" / "model.zip").rename(tmp_path / "emix_seed0" / "best.zip")
+    assert main(record_argv(str(tmp_path / "qmix_seed0" / "model.zip"), tmp_path / "v")) == 0
+    assert main(record_argv(str(tmp_path / "emix_seed0" / "best"), tmp_path / "v")) == 0
+    names = sorted(g.name.partition("_episode")[0] for g in (tmp_path / "v").glob("*.gif"))
+    assert names == ["emix_seed0_best"] * 2 + ["qmix_seed0"] * 2
+
+
+def test_sb3_vec_video_recorder_films_a_team_vec_env(tmp_path):
+    # SB3's VecVideoRecorder encodes with MoviePy, which neither SB3 nor sb3_emix installs.
+    moviepy = pytest.importorskip("moviepy", reason="SB3's VecVideoRecorder needs MoviePy (pip install moviepy)")
+    from stable_baselines3.common.vec_env import VecVideoRecorder
+
+    env = make_team_vec_env(spread_env(max_cycles=4, render_mode="rgb_array"), n_envs=2)
+    model = EMIX("MlpPolicy", env, seed=0, device="cpu")
+    recorder = VecVideoRecorder(env, str(tmp_path), lambda step: step == 0, video_length=5, name_prefix="spread")
+    obs, state, starts = recorder.reset(), None, np.ones(2, dtype=bool)
+    for _ in range(5):
+        actions, state = model.predict(obs, state, episode_start=starts, deterministic=True)
+        obs, _, starts, _ = recorder.step(actions)
+    recorder.close()
+    clip = moviepy.VideoFileClip(str(tmp_path / "spread-step-0-to-step-5.mp4"))
+    # The two copies' frames one above the other (SB3's tile_images), over the steps recorded
+    # (six frames given: the reset's and five steps'; MoviePy 2.2 writes one fewer).
+    assert tuple(clip.size) == (700, 1400) and clip.n_frames >= 5
+    clip.close()
 
 
 @pytest.mark.parametrize("no_gif", [False, True])
