@@ -18,6 +18,7 @@ from sb3_emix.commands import (
     compare_command,
     evaluate,
     list_presets,
+    push_command,
     record_command,
     train,
     tune,
@@ -258,6 +259,26 @@ def build_parser() -> argparse.ArgumentParser:
     compare_parser.add_argument("--baseline", help="method to compare against (default: the first run's)")
     compare_parser.add_argument("--output", default=".", help="folder for comparison.png (default .)")
     compare_parser.set_defaults(func=compare_command)
+
+    push_parser = commands.add_parser(
+        "push",
+        help="share a run folder on the Hugging Face Hub (model, preset, results, model card, GIF)",
+        description="Upload a run folder of sb3-emix train to a Hugging Face Hub model repo, created if absent: "
+        "model.zip, preset.json, summary.json, results.json, a model card (README.md) and the GIF. Signs in "
+        'with HF_TOKEN or hf auth login. Needs the hub extra (from a clone: pip install -e ".[hub]").',
+    )
+    push_parser.add_argument("run_dir", metavar="RUN_DIR", help="run folder of sb3-emix train")
+    push_parser.add_argument("--repo-id", required=True, help="USER/NAME (or ORGANIZATION/NAME) of the model repo")
+    push_parser.add_argument(
+        "--private", action="store_true", help="create the repo private (an existing repo keeps its visibility)"
+    )
+    push_parser.add_argument(
+        "--commit-message", help="message of the commit (default: the method, the task and the greedy return)"
+    )
+    push_parser.add_argument(
+        "--dry-run", action="store_true", help="build the folder, print its path and files, upload nothing"
+    )
+    push_parser.set_defaults(func=push_command)
 
     presets_parser = commands.add_parser("presets", help="list the task presets")
     presets_parser.set_defaults(func=list_presets)

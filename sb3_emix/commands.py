@@ -417,6 +417,27 @@ def compare_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def push_command(args: argparse.Namespace) -> int:
+    """
+    ``sb3-emix push``: a run folder to a Hugging Face Hub model repo (:mod:`sb3_emix.hub`).
+
+    :param args: parsed command line
+    :return: exit status
+    """
+    from sb3_emix import hub
+
+    try:
+        if args.dry_run:
+            staged = hub.stage_run(args.run_dir, args.repo_id)
+            print(f"Staged for {args.repo_id} in {staged.folder} (nothing uploaded): {', '.join(staged.files)}")
+            return 0
+        url = hub.push_to_hub(args.run_dir, args.repo_id, private=args.private, commit_message=args.commit_message)
+    except (ImportError, hub.HubError) as error:
+        raise CLIError(str(error)) from error
+    print(f"Pushed {args.run_dir} to {url}")
+    return 0
+
+
 def _load_model(args: argparse.Namespace, env: Any) -> EMIX:
     """The model of ``args.model``, with a message for a missing or unreadable file."""
     path = Path(args.model)
