@@ -112,18 +112,19 @@ def test_results_json_is_the_summarys_greedy_evaluation(run_dir, capsys, tmp_pat
     assert results["env_id"] == "simple_spread" and results["env"] == summary["env"]
     assert "win_rate" not in results  # mpe2 reports no wins
 
-    # A run on an env that reports wins (SMAX's) carries its win rate.
+    # A run that learned, on an env that reports wins (SMAX's), as its summary.json says.
     won = tmp_path / "won"
     shutil.copytree(run_dir, won)
-    (won / "summary.json").write_text(json.dumps({**summary, "trained_win_rate": 0.75, "untrained_win_rate": 0.0}))
+    evaluations = {"untrained_return_mean": -3.5, "untrained_return_std": 1.0, "untrained_win_rate": 0.0}
+    evaluations.update(trained_return_mean=12.25, trained_return_std=0.5, trained_win_rate=0.75)
+    (won / "summary.json").write_text(json.dumps({**summary, **evaluations}))
     folder, _ = dry_run(won, capsys)
-    assert json.loads((folder / "results.json").read_text())["win_rate"] == 0.75
-    metrics = front_matter((folder / "README.md").read_text())["model-index"][0]["results"][0]["metrics"]
-    assert {"type": "win_rate", "value": 0.75, "name": "win_rate", "verified": False} in metrics
-    assert (
-        "| after training | " in (folder / "README.md").read_text()
-        and "| 75.0% |" in (folder / "README.md").read_text()
-    )
+    results = json.loads((folder / "results.json").read_text())
+    assert (results["mean_reward"], results["std_reward"], results["win_rate"]) == (12.25, 0.5, 0.75)
+    card = (folder / "README.md").read_text()
+    metrics = front_matter(card)["model-index"][0]["results"][0]["metrics"]
+    assert [(m["type"], m["value"]) for m in metrics] == [("mean_reward", "12.25 +/- 0.50"), ("win_rate", 0.75)]
+    assert "| before training | -3.50 +/- 1.00 | 0.0% |\n| after training | 12.25 +/- 0.50 | 75.0% |" in card
 
 
 def test_the_model_card_has_the_metadata_the_hub_reads(run_dir, capsys):
