@@ -175,8 +175,8 @@ def start_learner(model: EMIX) -> float:
     :return: seconds until that round was back (the process's start included)
     """
     start = time.perf_counter()
-    model._train_in_background(1, model.batch_size)
-    model._sync_learner()
+    model.train(1, model.batch_size)
+    model._finish_gradient_steps()
     return time.perf_counter() - start
 
 

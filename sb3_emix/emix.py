@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import io
-import math
 import pathlib
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -29,17 +29,41 @@ from sb3_emix.arguments import (
 )
 from sb3_emix.buffers import EpisodeBatch, EpisodeReplayBuffer
 from sb3_emix.learner import OverlapLearning, check_device
-from sb3_emix.loss import LossSettings, emix_loss, gradient_step
+from sb3_emix.loss import LossSettings, emix_loss, gradient_step, mean_statistics
 from sb3_emix.policies import EMIXPolicy
 from sb3_emix.save_util import CheckpointMixin
 from sb3_emix.utils import atomic_save, deferred_interrupt, derived_seed, reuse_freed_memory
 from sb3_emix.vec_env import as_team_vec_env, check_team_observation, team_env_settings
 
 SelfEMIX = TypeVar("SelfEMIX", bound="EMIX")
+Method = TypeVar("Method", bound=Callable[..., Any])
 
 
 # Episodes between log dumps: 16 tables in 100k steps of 25-step episodes (SB3's 4 printed 1,000).
 DEFAULT_LOG_INTERVAL = 250
+
+
+def _learner_synced(take_optimizer: bool = False) -> Callable[[Method], Method]:
+    """
+    The rule of ``overlap_learning``, declared on every :class:`EMIX` method that reads or changes
+    the policy's weights: first wait for the learner process's round of gradient steps in progress
+    (:meth:`EMIX._finish_gradient_steps`). Outside ``learn()`` none is; inside it, the target updates,
+    the next round and callbacks (``EvalCallback``'s predict, ``CheckpointCallback``'s save) would
+    otherwise meet the weights mid-step. ``learn()`` also ends with every round it started finished.
+
+    :param take_optimizer: the method also uses the optimizer's state: bring it back from the learner
+    :return: the decorator
+    """
+
+    def decorator(method: Method) -> Method:
+        @functools.wraps(method)
+        def synced(self: EMIX, *args: Any, **kwargs: Any) -> Any:
+            self._finish_gradient_steps(take_optimizer)
+            return method(self, *args, **kwargs)
+
+        return synced  # type: ignore[return-value]
+
+    return decorator
 
 
 class EMIX(CheckpointMixin, OffPolicyAlgorithm):
@@ -238,13 +262,16 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
     def _on_episode_end(self) -> None:
         """Target updates count collected episodes (``target_update_interval``)."""
         if self._episode_num % self.target_update_interval == 0:
-            # The targets copy the online weights after the last round of steps. The first update
-            # fills every head, so the untrained initial mixer never enters the min; after it,
-            # one head in turn (round robin) takes each snapshot.
-            self._sync_learner()
-            m = self.n_target_mixers
-            self.policy.update_targets(range(m) if self._n_target_updates == 0 else [self._n_target_updates % m])
-            self._n_target_updates += 1
+            self._update_targets()
+
+    @_learner_synced()
+    def _update_targets(self) -> None:
+        """The targets copy the online weights after the last round of steps."""
+        # The first update fills every head, so the untrained initial mixer never enters the min;
+        # after it, one head in turn (round robin) takes each snapshot.
+        m = self.n_target_mixers
+        self.policy.update_targets(range(m) if self._n_target_updates == 0 else [self._n_target_updates % m])
+        self._n_target_updates += 1
 
     def _loss_settings(self) -> LossSettings:
         """The settings a gradient step reads, as they are now."""
@@ -260,55 +287,42 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         """
         return emix_loss(self.policy, batch, self._loss_settings(), n_real)
 
+    @_learner_synced()
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """
         Take ``gradient_steps`` gradient steps on batches of ``batch_size`` episodes (with
-        ``overlap_learning``, start them in the learner process).
+        ``overlap_learning``, as a round in the learner process while the next episodes are collected).
 
         :param gradient_steps: number of gradient steps
         :param batch_size: episodes per batch
         """
-        if self.overlap_learning:
-            self._train_in_background(gradient_steps, batch_size)
-            return
-        self._sync_learner(take_optimizer=True)
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         settings = self._loss_settings()
-        logs = []
-        for _ in range(gradient_steps):
-            batch = self.replay_buffer.sample(batch_size)
-            logs.append(gradient_step(self.policy, batch, settings, self._n_updates, self._count_update))
-        self._record_train_logs(logs)
-
-    def _train_in_background(self, gradient_steps: int, batch_size: int) -> None:
-        """
-        :meth:`train`'s steps as a round in the learner process; every reader of the weights
-        waits for it in :meth:`_sync_learner`.
-
-        :param gradient_steps: number of gradient steps
-        :param batch_size: episodes per batch
-        """
-        self._sync_learner()
-        self._update_learning_rate(self.policy.optimizer)
+        # Drawn lazily: start_round checks for a dead learner process first.
         batches = (self.replay_buffer.sample(batch_size) for _ in range(gradient_steps))
-        self._overlap_learning().start_round(batches, self._loss_settings(), self._n_updates)
+        if self.overlap_learning:
+            self._overlap_learning().start_round(batches, settings, self._n_updates)
+            return
+        logs = [gradient_step(self.policy, batch, settings, self._n_updates, self._count_update) for batch in batches]
+        self._record_train_logs(mean_statistics(logs))
 
-    def _sync_learner(self, take_optimizer: bool = False) -> None:
+    def _finish_gradient_steps(self, take_optimizer: bool = False) -> None:
         """
-        The guard of ``overlap_learning``: wait for the learner process's round in progress, if
-        any, and count and log its steps; called before the weights are read or changed.
+        The guard of ``overlap_learning`` (declared with :func:`_learner_synced`): wait for the
+        learner process's round in progress, if any, then count and record its steps as
+        :meth:`train` does steps taken here.
 
-        :param take_optimizer: also bring the optimizer's state back from the learner process
-            (for saving, loading or training here)
+        :param take_optimizer: also bring the optimizer's state back from the learner process (it
+            comes back anyway with ``overlap_learning`` off: the next steps are taken here)
         """
         if self._overlap is None:
             return
-        result = self._overlap.wait(take_optimizer)
+        result = self._overlap.wait(take_optimizer or not self.overlap_learning)
         self._n_updates += result.n_done
         if result.error is not None:
             raise result.error
-        self._record_train_logs(result.logs)
+        self._record_train_logs(result.statistics)
 
     def _overlap_learning(self) -> OverlapLearning:
         """The learner process and acting copy of ``overlap_learning``, made on first use."""
@@ -324,19 +338,13 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         """Count one gradient step, as part of its optimizer step."""
         self._n_updates += 1
 
-    def _record_train_logs(self, logs: list[dict[str, float]]) -> None:
-        """
-        Record the mean of each statistic over the steps (SB3's ``train/`` keys).
-
-        :param logs: each step's statistics
-        """
-        if not logs:
+    def _record_train_logs(self, statistics: dict[str, float]) -> None:
+        """Record a round's :func:`~sb3_emix.loss.mean_statistics` (if any) under SB3's ``train/`` keys."""
+        if not statistics:
             return
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        for key in logs[0]:
-            finite = [log[key] for log in logs if not math.isnan(log[key])]
-            if finite:  # surprise_to_reward is undefined on batches without reward
-                self.logger.record(f"train/{key}", float(np.mean(finite)))
+        for key, value in statistics.items():
+            self.logger.record(f"train/{key}", value)
 
     def _setup_learn(
         self,
@@ -444,6 +452,7 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
             raise
         return RolloutReturn(n_steps * env.num_envs, n_episodes, continue_training=True)
 
+    @_learner_synced()
     def predict(
         self,
         observation: dict[str, np.ndarray],
@@ -462,12 +471,12 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         :return: actions ([n_envs, N], or [N] for one env's observation) and the next state
         """
         check_team_observation(observation)
-        self._sync_learner()  # act with whole gradient steps only
         epsilon = 0.0 if deterministic else self.exploration_rate
         return self.policy.predict(
             observation, state, episode_start, deterministic, epsilon=epsilon, rng=self._exploration_rng
         )
 
+    @_learner_synced()
     def learn(
         self: SelfEMIX,
         total_timesteps: int,
@@ -518,8 +527,8 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
                     if steps > 0:
                         self.train(steps, self.batch_size)
         finally:
-            # learn() returns (or raises) with every gradient step it started finished.
-            self._sync_learner(take_optimizer=True)
+            # learn() returns (or raises) with every gradient step it started finished and counted.
+            self._finish_gradient_steps(take_optimizer=True)
         callback.on_training_end()
         if not warned and self._n_updates == updates_before and self.num_timesteps >= total_timesteps:
             warn_if_no_gradient_step(self)
@@ -532,9 +541,7 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         return getattr(self.env, "max_episode_steps", None)
 
     def _excluded_save_params(self) -> list[str]:
-        # The rollout state belongs to the env's current episodes, which a load does not restore;
-        # the learner process and the acting copy of the agent belong to this instance (save()
-        # takes the optimizer's state back from the learner first).
+        # This instance's: the env's episodes in progress (a load does not restore them) and the learner.
         return [
             *super()._excluded_save_params(),
             "_last_rnn_states",
@@ -544,15 +551,16 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
             "_overlap",
         ]
 
+    @_learner_synced(take_optimizer=True)
     def get_parameters(self) -> dict[str, dict]:
         """
         The policy's and optimizer's state dicts (SB3's), after any gradient steps in progress.
 
         :return: a dict of state dicts, by object name
         """
-        self._sync_learner(take_optimizer=True)
         return super().get_parameters()
 
+    @_learner_synced(take_optimizer=True)
     def set_parameters(
         self,
         load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, dict],
@@ -566,12 +574,12 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         :param exact_match: every parameter must be given
         :param device: where to put them
         """
-        self._sync_learner(take_optimizer=True)
         super().set_parameters(load_path_or_dict, exact_match, device)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
 
+    @_learner_synced(take_optimizer=True)
     def save(
         self,
         path: str | pathlib.Path | io.BufferedIOBase,
@@ -586,7 +594,6 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         :param exclude: attributes not to save, in addition to the defaults
         :param include: attributes to save even if excluded by default
         """
-        self._sync_learner(take_optimizer=True)
         if isinstance(path, io.BufferedIOBase):
             super().save(path, exclude, include)
         else:

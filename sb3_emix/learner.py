@@ -4,7 +4,8 @@ A thread is not enough: the learner's many small torch ops per step need the GIL
 and so does the pure-Python env, so they would take turns. A process has its own interpreter.
 The policy's parameters and buffers live in shared memory, so both processes see one copy of
 the weights: the learner receives each round's batches (drawn in the main process, in order)
-and sends back only its logs.
+and sends back only the round's statistics (each one's mean over its steps), which the main
+process records under the same ``train/`` keys as a sequential run.
 
 The optimizer's state is in one place at a time. It goes to the learner with the first round
 after the main process last had it, and comes back before the main process reads or changes it
@@ -27,7 +28,7 @@ import torch.multiprocessing as mp
 
 from sb3_emix.agents import RNNAgent
 from sb3_emix.buffers import EpisodeBatch
-from sb3_emix.loss import LossSettings, gradient_step
+from sb3_emix.loss import LossSettings, gradient_step, mean_statistics
 from sb3_emix.policies import EMIXPolicy
 from sb3_emix.utils import reuse_freed_memory
 
@@ -106,7 +107,7 @@ def _serve(connection: Any, policy: EMIXPolicy, threads: int) -> None:
             count = functools.partial(done.append, 1)
             batches, settings = to_torch(batches), LossSettings(*settings)
             logs = [gradient_step(policy, batch, settings, n_updates + i, count) for i, batch in enumerate(batches)]
-            connection.send(("done", logs))
+            connection.send(("done", len(done), mean_statistics(logs)))
         except BaseException as error:  # sent to the main process, which raises it
             details = "".join(traceback.format_exception(error))
             try:
@@ -206,15 +207,15 @@ class LearnerProcess:
         :return: what the round did (empty when none was running)
         """
         if not self._running:
-            return RoundResult([], 0, None)
+            return RoundResult({}, 0, None)
         self._running = False
         reply = self._receive()
         if reply[0] == "done":
-            return RoundResult(reply[1], len(reply[1]), None)
+            return RoundResult(reply[2], reply[1], None)
         _, error, n_done, details = reply
         if error is None:
             error = LearnerError(f"The learner process raised:\n{details}")
-        return RoundResult([], n_done, error)
+        return RoundResult({}, n_done, error)
 
     def optimizer_state(self) -> dict[str, Any]:
         """The learner's optimizer state dict (call after :meth:`join`)."""
@@ -243,12 +244,13 @@ class RoundResult(NamedTuple):
     """
     What one round of gradient steps in the learner process did.
 
-    :param logs: each step's statistics (empty when the round raised)
+    :param statistics: the round's statistics, each one's mean over its steps
+        (:func:`~sb3_emix.loss.mean_statistics`; empty when the round raised or none ran)
     :param n_done: gradient steps taken (those before the error, when it raised)
     :param error: what the round raised, or ``None``
     """
 
-    logs: list[dict[str, float]]
+    statistics: dict[str, float]
     n_done: int
     error: BaseException | None
 
@@ -322,7 +324,7 @@ class OverlapLearning:
         :return: what the round did
         """
         if self.process is None:
-            return RoundResult([], 0, None)
+            return RoundResult({}, 0, None)
         try:
             result = self.process.join()
             take = take_optimizer and self.holds_optimizer and result.error is None

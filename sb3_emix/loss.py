@@ -11,6 +11,7 @@ import math
 from collections.abc import Callable
 from typing import NamedTuple
 
+import numpy as np
 import torch as th
 
 from sb3_emix.buffers import EpisodeBatch
@@ -265,6 +266,22 @@ def batch_statistics(totals: dict[str, th.Tensor]) -> dict[str, float]:
         reward_abs = values.pop("reward_abs")
         values["surprise_to_reward"] = values["surprise_abs"] / reward_abs if reward_abs > 0 else math.nan
     return values
+
+
+def mean_statistics(logs: list[dict[str, float]]) -> dict[str, float]:
+    """
+    The logged statistics of a round of gradient steps: each one's mean over the steps where it
+    is defined (``surprise_to_reward`` is NaN on batches without reward).
+
+    :param logs: each step's statistics (:func:`gradient_step`)
+    :return: the means, in the steps' key order (empty for no steps)
+    """
+    means = {}
+    for key in logs[0] if logs else ():
+        finite = [log[key] for log in logs if not math.isnan(log[key])]
+        if finite:
+            means[key] = float(np.mean(finite))
+    return means
 
 
 def raise_if_non_finite(values: dict[str, float], grad_norm: th.Tensor, n_updates: int) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import csv
 import os
 import signal
 
@@ -11,6 +12,7 @@ import pytest
 import torch as th
 from conftest import params, toy_model
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
 from toy_env import ToyEnv
 
 from sb3_emix import EMIX
@@ -108,18 +110,60 @@ def test_a_failing_gradient_step_in_the_learner_process_raises_in_learn_and_leav
 def test_save_and_predict_wait_for_the_steps_in_progress_and_the_setting_round_trips(tmp_path):
     model = toy_model(overlap_learning=True).learn(60)
     # A round started by hand, as learn() does after an episode: save() must not catch it midway.
-    model._train_in_background(3, 4)
+    model.train(3, 4)
     path = tmp_path / "model.zip"
     model.save(path)
     assert idle(model)
     loaded = EMIX.load(path, env=ToyEnv())
     assert loaded.overlap_learning is True and loaded._n_updates == model._n_updates
     assert_same_params(model, loaded)
-    model._train_in_background(1, 4)
+    model.train(1, 4)
     obs = model.env.reset()
     model.predict(obs, deterministic=True)
     assert idle(model)
     loaded.learn(60, reset_num_timesteps=False)
+
+
+def test_get_and_set_parameters_wait_for_the_steps_in_progress_and_bring_the_optimizer_back():
+    model = toy_model(overlap_learning=True).learn(60)
+    before = copy.deepcopy(model.get_parameters())  # state dicts hold the live (shared) tensors
+    model.train(3, 4)
+    taken = model.get_parameters()
+    assert idle(model) and not model._overlap.holds_optimizer
+    assert any(not th.equal(taken["policy"][k], before["policy"][k]) for k in before["policy"])
+    model.train(3, 4)
+    model.set_parameters(before)
+    # The round finished before the weights were set, so none of its steps landed on them.
+    assert idle(model) and not model._overlap.holds_optimizer
+    for key, value in before["policy"].items():
+        assert th.equal(model.policy.state_dict()[key], value), key
+
+
+def train_logs(model: EMIX) -> dict[str, float]:
+    return {key: value for key, value in model.logger.name_to_value.items() if key.startswith("train/")}
+
+
+def test_the_learner_process_statistics_are_recorded_under_the_sequential_keys_with_its_values():
+    # No dumps (log_interval=None): each key keeps the value of its last record, the last round's.
+    overlapped = toy_model(overlap_learning=True, **FAST).learn(300, log_interval=None)
+    reference = lagged_model().learn(300, log_interval=None)
+    logs = train_logs(overlapped)
+    assert logs.keys() >= {"train/loss", "train/td_error_abs", "train/grad_norm", "train/energy_ratio"}
+    assert logs == train_logs(reference)
+
+
+def test_progress_csv_of_an_overlapped_run_fills_the_columns_of_a_sequential_one(tmp_path):
+    columns = {}
+    for overlap in (False, True):
+        model = toy_model(overlap_learning=overlap, **FAST)
+        model.set_logger(configure(str(tmp_path / str(overlap)), ["csv"]))
+        model.learn(300, log_interval=10)
+        with open(tmp_path / str(overlap) / "progress.csv") as file:
+            rows = list(csv.DictReader(file))
+        columns[overlap] = {key for key in rows[0] if key.startswith("train/")}
+        for key in ["train/loss", "train/td_error_abs", "train/grad_norm", "train/energy_ratio", "train/n_updates"]:
+            assert rows[-1][key], (overlap, key)
+    assert columns[True] == columns[False]
 
 
 def test_parameters_and_settings_changed_between_learn_calls_reach_the_learner_process():
@@ -142,7 +186,7 @@ def test_a_killed_learner_process_is_reported_and_a_new_one_takes_over():
     first = model._overlap.process
     first._process.kill()
     first._process.join()
-    model._train_in_background(1, 4)  # a dead process is replaced before a round starts
+    model.train(1, 4)  # a dead process is replaced before a round starts
     assert model._overlap.process is not first and model._overlap.process.alive
     model._overlap.process._process.kill()
     with pytest.raises(RuntimeError, match="learner process of overlap_learning ended unexpectedly"):
@@ -151,18 +195,18 @@ def test_a_killed_learner_process_is_reported_and_a_new_one_takes_over():
     model.learn(60, reset_num_timesteps=False)
     assert idle(model)
     # Dead between rounds while it held the newest optimizer state: that loss is reported too.
-    model._train_in_background(1, 4)
-    model._sync_learner()
+    model.train(1, 4)
+    model._finish_gradient_steps()
     model._overlap.process._process.kill()
     model._overlap.process._process.join()
     with pytest.raises(RuntimeError, match="ended unexpectedly"):
-        model._train_in_background(1, 4)
+        model.train(1, 4)
 
 
 def test_saving_after_the_learner_process_died_with_the_optimizer_state_refuses_and_writes_nothing(tmp_path):
     model = toy_model(overlap_learning=True).learn(60)
-    model._train_in_background(1, 4)
-    model._sync_learner()  # the newest optimizer state is still the learner's
+    model.train(1, 4)
+    model._finish_gradient_steps()  # the newest optimizer state is still the learner's
     model._overlap.process._process.kill()
     model._overlap.process._process.join()
     with pytest.raises(RuntimeError, match="ended unexpectedly"):
