@@ -171,6 +171,17 @@ def build_parser() -> argparse.ArgumentParser:
     train_parser.add_argument(
         "--batch-size", type=_positive_int, help="episodes per gradient step (default: the preset's, else 32)"
     )
+    train_parser.add_argument(
+        "--tensorboard-log",
+        metavar="DIR",
+        help="also log to TensorBoard (SB3's tensorboard_log), in DIR/<run folder name>_<n>",
+    )
+    train_parser.add_argument(
+        "--wandb-project",
+        metavar="NAME",
+        help="also log to Weights & Biases project NAME (its run kept in the run folder's wandb/; offline with "
+        "WANDB_MODE=offline); needs the wandb extra",
+    )
     train_parser.set_defaults(func=train)
 
     eval_parser = commands.add_parser(

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib.util
 import json
 import os
 import re
@@ -16,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import EvalCallback
-from stable_baselines3.common.logger import configure
-from stable_baselines3.common.utils import get_device
+from stable_baselines3.common.logger import Logger, configure, make_output_format
+from stable_baselines3.common.utils import get_device, get_latest_run_id
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.compare import compare, comparison_table, plot_comparison, scores_from_run_folders
@@ -166,6 +168,41 @@ def _run_folder(args: argparse.Namespace, method: str) -> Path:
     return out_dir
 
 
+def _import_wandb() -> Any:
+    """The ``wandb`` module, for ``--wandb-project``; its absence is said in one line, before anything runs."""
+    try:
+        import wandb
+    except ImportError as error:
+        raise CLIError("--wandb-project needs Weights & Biases: pip install sb3_emix[wandb]") from error
+    return wandb
+
+
+def _train_logger(out_dir: Path, tensorboard_log: str | None, resume: bool) -> Logger:
+    """
+    The run's SB3 logger: the table on stdout and in ``progress.csv``, and with ``tensorboard_log``
+    TensorBoard events in ``tensorboard_log/<run folder name>_<n>``, numbered as SB3 numbers its
+    runs (a resumed run goes on in the last one, as ``learn(reset_num_timesteps=False)`` does).
+
+    :param out_dir: the run folder
+    :param tensorboard_log: the TensorBoard folder, or ``None``
+    :param resume: whether the run continues an earlier one
+    :return: the logger
+    """
+    logger = configure(str(out_dir), ["stdout", "csv"])
+    if tensorboard_log is not None:
+        run_id = get_latest_run_id(tensorboard_log, out_dir.name) + (0 if resume else 1)
+        folder = os.path.join(tensorboard_log, f"{out_dir.name}_{max(run_id, 1)}")
+        logger.output_formats.append(make_output_format("tensorboard", folder))
+    return logger
+
+
+def _wandb_callback() -> Any:
+    """W&B's SB3 callback (``wandb.integration.sb3``): the model's attributes join the run's config."""
+    from wandb.integration.sb3 import WandbCallback
+
+    return WandbCallback()
+
+
 def train(args: argparse.Namespace) -> int:
     """
     ``sb3-emix train``: evaluate, train, evaluate again and write the run folder.
@@ -185,12 +222,18 @@ def train(args: argparse.Namespace) -> int:
     settings = model_settings({**model_kwargs, "seed": args.seed, "device": args.device, "overlap_learning": overlap})
     method = method_name(settings)
     out_dir = _run_folder(args, method)
+    wandb = _import_wandb() if args.wandb_project else None
+    # W&B syncs SB3's TensorBoard events (as in SB3's W&B guide): without --tensorboard-log, they go in the run folder.
+    tensorboard_log = args.tensorboard_log or (str(out_dir / "tensorboard") if wandb else None)
+    if tensorboard_log and importlib.util.find_spec("tensorboard") is None:
+        raise CLIError("logging to TensorBoard needs it installed: pip install tensorboard")
+    settings["tensorboard_log"] = tensorboard_log
     try:
         run = build_run(
             spec,
             env_kwargs,
             team_kwargs,
-            {**model_kwargs, "overlap_learning": overlap},
+            {**model_kwargs, "overlap_learning": overlap, "tensorboard_log": tensorboard_log},
             args.seed,
             args.device,
             args.n_envs,
@@ -204,6 +247,7 @@ def train(args: argparse.Namespace) -> int:
     if args.resume:
         earlier = RunSummary.read(out_dir) if (out_dir / "summary.json").exists() else None
         model = _resume(args, out_dir, run)
+        model.tensorboard_log = tensorboard_log
         old_progress = (out_dir / "progress.csv").read_text() if (out_dir / "progress.csv").exists() else None
         if (out_dir / "evaluations.npz").exists():
             old_evaluations = dict(np.load(out_dir / "evaluations.npz"))
@@ -213,7 +257,14 @@ def train(args: argparse.Namespace) -> int:
         clear_run_folder(out_dir)
     # Created only now: a run that fails on its env or settings leaves no empty folder behind.
     out_dir.mkdir(parents=True, exist_ok=True)
-    logger = configure(str(out_dir), ["stdout", "csv"])
+    wandb_run = None
+    if wandb is not None:
+        # Before the logger: sync_tensorboard follows the TensorBoard writers made after it.
+        config = jsonable({**settings, "method": method, "preset": _preset_name(args), "timesteps": timesteps})
+        wandb_run = wandb.init(
+            project=args.wandb_project, name=out_dir.name, dir=str(out_dir), config=config, sync_tensorboard=True
+        )
+    logger = _train_logger(out_dir, tensorboard_log, args.resume)
     model.set_logger(logger)
 
     # Seeding the resets makes the untrained and trained evaluations play the same episodes.
@@ -243,8 +294,9 @@ def train(args: argparse.Namespace) -> int:
         warnings.filterwarnings("ignore", message="rich is experimental")
         model.learn(
             remaining,
-            callback=eval_callback,
+            callback=eval_callback if wandb is None else [eval_callback, _wandb_callback()],
             log_interval=args.log_interval,
+            tb_log_name=out_dir.name,
             progress_bar=True,
             reset_num_timesteps=not args.resume,
         )
@@ -304,6 +356,11 @@ def train(args: argparse.Namespace) -> int:
         ),
     )
     summary.write(out_dir)
+    if wandb_run is not None:
+        scalars = {k: v for k, v in dataclasses.asdict(summary).items() if isinstance(v, int | float)}
+        wandb_run.summary.update(scalars)
+        wandb_run.finish()
+        wandb.tensorboard.unpatch()  # the patch outlives the run: leave later writers in this process alone
     print(
         f"Greedy evaluation: untrained {untrained.describe()} -> trained {trained.describe()} after "
         f"{model._n_updates} gradient steps; wall time {summary.wall_time_s:.1f} s; run folder {out_dir}"

@@ -380,6 +380,52 @@ def test_train_resume_continues_the_run_from_its_model_and_buffer(tmp_path, caps
     assert steps == sorted(steps) and steps[0] <= 40 < steps[-1]
 
 
+def test_train_logs_to_tensorboard_in_a_folder_named_after_the_run_and_resumes_there(tmp_path):
+    event_accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    run, tensorboard_log = tmp_path / "run", tmp_path / "tb"
+    # With overlap_learning the train/ values come from the learner process.
+    assert (
+        _quick_train(tmp_path, "--output", str(run), "--tensorboard-log", str(tensorboard_log), "--overlap-learning")
+        == 0
+    )
+    assert (
+        _quick_train(
+            tmp_path, "--output", str(run), "--tensorboard-log", str(tensorboard_log), "--resume", "--timesteps", "80"
+        )
+        == 0
+    )
+    assert [folder.name for folder in tensorboard_log.iterdir()] == ["run_1"]
+    events = event_accumulator.EventAccumulator(str(tensorboard_log / "run_1"))
+    events.Reload()
+    scalars = set(events.Tags()["scalars"])
+    assert {"train/loss", "train/td_error_abs", "train/grad_norm", "rollout/exploration_rate"} <= scalars
+    assert max(event.step for event in events.Scalars("train/loss")) == 80
+    assert EMIX.load(run / "model.zip").tensorboard_log == str(tensorboard_log)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["settings"]["model_settings"]["tensorboard_log"] == str(tensorboard_log)
+
+
+def test_train_logs_to_weights_and_biases_by_syncing_its_tensorboard_events(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    run = tmp_path / "run"
+    assert _quick_train(tmp_path, "--output", str(run), "--wandb-project", "sb3-emix-tests") == 0
+    (offline_run,) = (run / "wandb").glob("offline-run-*")  # the run W&B keeps for `wandb sync`
+    (records,) = offline_run.glob("run-*.wandb")
+    logged = records.read_bytes()
+    for key in [b"train/loss", b"train/grad_norm", b"rollout/exploration_rate", b"trained_return_mean"]:
+        assert key in logged, key
+    assert list((run / "tensorboard").iterdir())[0].name == "run_1"  # what W&B synced, in the run folder
+
+
+def test_wandb_project_without_wandb_installed_is_refused_in_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb raises ImportError
+    assert _quick_train(tmp_path, "--output", str(tmp_path / "run"), "--wandb-project", "p") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pip install sb3_emix[wandb]" in err
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
