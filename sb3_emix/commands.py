@@ -177,22 +177,33 @@ def _import_wandb() -> Any:
     return wandb
 
 
-def _train_logger(out_dir: Path, tensorboard_log: str | None, resume: bool) -> Logger:
+def _tensorboard_folder(tensorboard_log: str | None, out_dir: Path, resume: bool) -> str | None:
     """
-    The run's SB3 logger: the table on stdout and in ``progress.csv``, and with ``tensorboard_log``
-    TensorBoard events in ``tensorboard_log/<run folder name>_<n>``, numbered as SB3 numbers its
-    runs (a resumed run goes on in the last one, as ``learn(reset_num_timesteps=False)`` does).
+    Where a run's TensorBoard events go: ``tensorboard_log/<run folder name>_<n>``, numbered as SB3
+    numbers its runs (a resumed run goes on in the last one, as ``learn(reset_num_timesteps=False)`` does).
+
+    :param tensorboard_log: the TensorBoard folder (``None``: no events)
+    :param out_dir: the run folder
+    :param resume: whether the run continues an earlier one
+    :return: the events' folder, or ``None``
+    """
+    if tensorboard_log is None:
+        return None
+    run_id = get_latest_run_id(tensorboard_log, out_dir.name) + (0 if resume else 1)
+    return os.path.join(tensorboard_log, f"{out_dir.name}_{max(run_id, 1)}")
+
+
+def _train_logger(out_dir: Path, tensorboard_folder: str | None) -> Logger:
+    """
+    The run's SB3 logger: the table on stdout and in ``progress.csv``, and TensorBoard events.
 
     :param out_dir: the run folder
-    :param tensorboard_log: the TensorBoard folder, or ``None``
-    :param resume: whether the run continues an earlier one
+    :param tensorboard_folder: where the events go (:func:`_tensorboard_folder`), or ``None``
     :return: the logger
     """
     logger = configure(str(out_dir), ["stdout", "csv"])
-    if tensorboard_log is not None:
-        run_id = get_latest_run_id(tensorboard_log, out_dir.name) + (0 if resume else 1)
-        folder = os.path.join(tensorboard_log, f"{out_dir.name}_{max(run_id, 1)}")
-        logger.output_formats.append(make_output_format("tensorboard", folder))
+    if tensorboard_folder is not None:
+        logger.output_formats.append(make_output_format("tensorboard", tensorboard_folder))
     return logger
 
 
@@ -257,14 +268,18 @@ def train(args: argparse.Namespace) -> int:
         clear_run_folder(out_dir)
     # Created only now: a run that fails on its env or settings leaves no empty folder behind.
     out_dir.mkdir(parents=True, exist_ok=True)
+    tensorboard_folder = _tensorboard_folder(tensorboard_log, out_dir, args.resume)
     wandb_run = None
     if wandb is not None:
-        # Before the logger: sync_tensorboard follows the TensorBoard writers made after it.
+        # Before the logger: sync_tensorboard follows the writers made after it. Named as the root,
+        # the folder's keys stay SB3's (train/loss, not <folder>/train/loss), read from the start.
+        wandb.tensorboard.unpatch()
+        wandb.tensorboard.patch(root_logdir=tensorboard_folder)
         config = jsonable({**settings, "method": method, "preset": _preset_name(args), "timesteps": timesteps})
         wandb_run = wandb.init(
             project=args.wandb_project, name=out_dir.name, dir=str(out_dir), config=config, sync_tensorboard=True
         )
-    logger = _train_logger(out_dir, tensorboard_log, args.resume)
+    logger = _train_logger(out_dir, tensorboard_folder)
     model.set_logger(logger)
 
     # Seeding the resets makes the untrained and trained evaluations play the same episodes.

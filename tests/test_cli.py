@@ -415,6 +415,7 @@ def test_train_logs_to_weights_and_biases_by_syncing_its_tensorboard_events(tmp_
     logged = records.read_bytes()
     for key in [b"train/loss", b"train/grad_norm", b"rollout/exploration_rate", b"trained_return_mean"]:
         assert key in logged, key
+    assert b"run_1/train/loss" not in logged  # SB3's keys, not prefixed with the events' folder
     assert list((run / "tensorboard").iterdir())[0].name == "run_1"  # what W&B synced, in the run folder
 
 
