@@ -12,6 +12,7 @@ import dataclasses
 import inspect
 import io
 import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -223,6 +224,8 @@ class RunSummary:
 
 # The files a run folder holds besides summary.json, removed by --overwrite with the old GIFs.
 RUN_FILES = ("model.zip", "replay_buffer.pkl", "progress.csv", "evaluations.npz", "learning_curve.png")
+# What --wandb-project writes into the run folder: W&B's run and the TensorBoard events it syncs.
+RUN_LOG_FOLDERS = ("wandb", "tensorboard")
 
 
 def is_run_folder(folder: Path) -> bool:
@@ -237,12 +240,15 @@ def is_run_folder(folder: Path) -> bool:
 
 def clear_run_folder(folder: Path) -> None:
     """
-    Remove a run's files from ``folder`` (``--overwrite``), the GIFs of its episodes included.
+    Remove a run's files from ``folder`` (``--overwrite``), the GIFs of its episodes and its
+    W&B and TensorBoard logs included.
 
     :param folder: a run folder
     """
     for name in (*RUN_FILES, SUMMARY_FILE):
         (folder / name).unlink(missing_ok=True)
+    for name in RUN_LOG_FOLDERS:
+        shutil.rmtree(folder / name, ignore_errors=True)
     for gif in folder.glob("policy_episode*"):
         gif.unlink()
 
