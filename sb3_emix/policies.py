@@ -248,7 +248,7 @@ class EMIXPolicy(BasePolicy):
         :param rng: the generator exploration draws from (default: numpy's global one)
         :return: actions ([n_envs, N], or [N] for one env's observation) and the next state
         """
-        vectorized = np.asarray(observation["obs"]).ndim == 3
+        vectorized = self._check_prediction_shapes(observation, state, episode_start)
         if not vectorized:
             observation = {k: np.asarray(v)[None] for k, v in observation.items()}
         obs = th.as_tensor(observation["obs"], device=self.device)
@@ -266,6 +266,52 @@ class EMIXPolicy(BasePolicy):
         actions = actions_th.cpu().numpy()
         next_state = (hidden.cpu().numpy(), actions)
         return (actions if vectorized else actions[0]), next_state
+
+    def _check_prediction_shapes(
+        self,
+        observation: dict[str, np.ndarray],
+        state: tuple[np.ndarray, np.ndarray] | None,
+        episode_start: np.ndarray | None,
+    ) -> bool:
+        """
+        Check the shapes :meth:`predict` is given against this policy's observation space, so that
+        a model used on another env gets a sentence instead of a matmul error from inside the agent.
+
+        :param observation: the team observation (its keys are already checked)
+        :param state: the recurrent state given to :meth:`predict`, or ``None``
+        :param episode_start: the episode starts given to :meth:`predict`, or ``None``
+        :return: whether the observation holds several envs (``[n_envs, N, ...]``)
+        :raises ValueError: a key's shape, or the state's, is not the one this policy acts on
+        """
+        obs_shape = np.shape(observation["obs"])
+        vectorized = len(obs_shape) == 3
+        n_envs = obs_shape[0] if vectorized else None
+        for key in ("obs", "action_mask"):
+            expected = self.observation_space[key].shape  # (N, O) and (N, A)
+            given = np.shape(observation[key])
+            if given != ((n_envs, *expected) if vectorized else expected):
+                what = {"obs": "observation features", "action_mask": "actions"}[key]
+                raise ValueError(
+                    f"predict: observation[{key!r}] has shape {given}, expected {expected} for one env or "
+                    f"(n_envs, {', '.join(map(str, expected))}) ({expected[0]} agents, {expected[1]} {what} "
+                    "each): this model was trained on another env, or the observation is not its team VecEnv's"
+                )
+        n = n_envs or 1
+        if episode_start is not None and np.size(episode_start) != n:
+            raise ValueError(
+                f"predict: episode_start has {np.size(episode_start)} values, expected one per env ({n}): "
+                f"the observation holds {n} env(s)"
+            )
+        if state is not None:
+            expected_state = ((n, self.n_agents, self.agent.hidden_dim), (n, self.n_agents))
+            given_state = (np.shape(state[0]), np.shape(state[1]))
+            if given_state != expected_state:
+                raise ValueError(
+                    f"predict: state has shapes {given_state}, expected {expected_state} (hidden state and previous "
+                    f"actions of {n} env(s)): pass the state the last predict returned for these envs, or "
+                    "None at an episode start"
+                )
+        return vectorized
 
     def act(
         self,

@@ -189,6 +189,25 @@ def test_predict_on_a_raw_pettingzoo_observation_says_what_to_pass():
         model.predict(raw_obs["agent_0"])
 
 
+def test_predict_with_the_wrong_shapes_names_the_key_and_both_shapes():
+    model = EMIX("MlpPolicy", spread_env(max_cycles=6), seed=0, device="cpu")
+    obs = model.get_env().reset()  # obs [1, 3, 18], action_mask [1, 3, 5]
+    with pytest.raises(ValueError, match=r"observation\['obs'\] has shape \(1, 3, 7\), expected \(3, 18\)"):
+        model.predict({**obs, "obs": obs["obs"][..., :7]})
+    two_agents = {k: v[:, :2] for k, v in obs.items()}
+    with pytest.raises(ValueError, match=r"observation\['obs'\] has shape \(1, 2, 18\).*3 agents"):
+        model.predict(two_agents)
+    with pytest.raises(ValueError, match=r"observation\['action_mask'\] has shape \(3, 3\), expected \(3, 5\)"):
+        model.predict({k: v[0] for k, v in {**obs, "action_mask": obs["action_mask"][..., :3]}.items()})
+    _, state = model.predict(obs)
+    two_envs = {k: np.concatenate([v, v]) for k, v in obs.items()}
+    with pytest.raises(ValueError, match=r"state has shapes \(\(1, 3, 64\), \(1, 3\)\), expected \(\(2, 3, 64\)"):
+        model.predict(two_envs, state)
+    with pytest.raises(ValueError, match="episode_start has 3 values, expected one per env \\(2\\)"):
+        model.predict(two_envs, episode_start=np.zeros(3, dtype=bool))
+    assert model.predict(two_envs, episode_start=np.zeros(2, dtype=bool))[0].shape == (2, 3)
+
+
 def test_same_seed_gives_identical_parameters():
     # Seeding covers the global RNGs, so each run is built and trained in turn (as in SB3's tests).
     a = toy_model(seed=3)
