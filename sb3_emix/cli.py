@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--log-interval",
         type=_positive_int,
         default=DEFAULT_LOG_INTERVAL,
-        help=f"log every this many episodes (default {DEFAULT_LOG_INTERVAL}: 16 tables in the default 100k steps)",
+        help=f"log every this many episodes (default {DEFAULT_LOG_INTERVAL}: 80 tables in the default 100k steps)",
     )
     # Shown: both count episodes, not steps (unlike DQN), and a short run must fill them first.
     train_parser.add_argument(

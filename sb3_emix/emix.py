@@ -38,8 +38,9 @@ from sb3_emix.vec_env import as_team_vec_env, check_team_observation, team_env_s
 SelfEMIX = TypeVar("SelfEMIX", bound="EMIX")
 
 
-# Episodes between log dumps: 16 tables in 100k steps of 25-step episodes (SB3's 4 printed 1,000).
-DEFAULT_LOG_INTERVAL = 250
+# Team episodes between log dumps: with 25-step episodes a table every 1,250 steps, so a 3,000-step
+# try prints two and 100k steps 80 (SB3's DQN default of 4 printed 1,000; 250 printed none in 3,000).
+DEFAULT_LOG_INTERVAL = 50
 
 
 class EMIX(CheckpointMixin, OffPolicyAlgorithm):
@@ -482,8 +483,8 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
 
         :param total_timesteps: joint env steps to train for
         :param callback: SB3 callback(s)
-        :param log_interval: dump logs every this many episodes (default 250: 16 tables in 100k
-            steps of 25-step episodes)
+        :param log_interval: dump logs every this many team episodes (default 50: a table every
+            1,250 steps of 25-step episodes)
         :param tb_log_name: tensorboard run name
         :param reset_num_timesteps: start counting from 0 (``False`` to continue a run)
         :param progress_bar: show a progress bar (needs ``tqdm`` and ``rich``)

@@ -198,11 +198,12 @@ def test_an_sb3_emix_folder_in_the_working_directory_does_not_reach_the_learner_
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["overlap_learning"] is True
 
 
-def test_the_main_job_logs_10_to_20_tables():
-    # The default preset: 100,000 steps of 25-step episodes (4,000 episodes), 210 tables before.
+def test_the_main_job_logs_a_table_every_few_seconds_not_every_episode():
+    # The default preset: 100,000 steps of 25-step episodes (4,000 episodes) in about 5 minutes:
+    # 16 tables left a 3,000-step try without one; logging every 4 episodes (SB3's DQN) printed 1,000.
     args = build_parser().parse_args(["train"])
     episodes = PRESETS["simple_spread"]["timesteps"] // PRESETS["simple_spread"]["env_kwargs"]["max_cycles"]
-    assert 10 <= episodes // args.log_interval <= 20
+    assert 40 <= episodes // args.log_interval <= 100
 
 
 def test_help_shows_the_options_counted_in_episodes():

@@ -16,6 +16,7 @@ from stable_baselines3.common.logger import configure
 from toy_env import ToyEnv
 
 from sb3_emix import EMIX, EpisodeReplayBuffer, make_team_vec_env
+from sb3_emix.emix import DEFAULT_LOG_INTERVAL
 from sb3_emix.envs import mpe2_module
 from sb3_emix.vec_env import RESET_KEY, STEP_KEY, TeamInfoWrapper, TeamResetRecord, TeamStepRecord
 
@@ -425,7 +426,7 @@ def test_a_learn_that_took_no_gradient_step_says_so_when_the_episode_length_is_u
         model.learn(12)
 
 
-def test_the_default_log_interval_prints_10_to_20_tables_in_a_4000_episode_run(monkeypatch):
+def test_the_default_log_interval_dumps_once_per_that_many_team_episodes(monkeypatch):
     # 100k steps of simple_spread are 4,000 episodes: logging every 4 printed 1,000 tables.
     model = toy_model(ToyEnv(max_steps=1), learning_starts=10**6, buffer_size=10**6, verbose=1)
     dumps = []
@@ -433,7 +434,17 @@ def test_the_default_log_interval_prints_10_to_20_tables_in_a_4000_episode_run(m
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # no gradient step is wanted here
         model.learn(4000)
-    assert 10 <= len(dumps) <= 20, len(dumps)
+    assert dumps == list(range(DEFAULT_LOG_INTERVAL, 4001, DEFAULT_LOG_INTERVAL)) and len(dumps) <= 100
+
+
+def test_a_3000_step_run_with_verbose_1_prints_a_rollout_table(capsys):
+    # 120 episodes of simple_spread: the default log interval must fall within them.
+    model = EMIX("MlpPolicy", spread_env(), learning_starts=10**6, buffer_size=200, seed=0, device="cpu", verbose=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # no gradient step is wanted here
+        model.learn(3000)
+    out = capsys.readouterr().out
+    assert "rollout/" in out and "ep_rew_mean" in out and out.count("total_timesteps") >= 2
 
 
 def test_rmsprop_keeps_the_paper_settings_unless_overridden():
