@@ -1,4 +1,4 @@
-"""The README's quickstart runs as written."""
+"""The README's quickstart runs as written, and the usage doc names what the code has."""
 
 from __future__ import annotations
 
@@ -7,12 +7,21 @@ from pathlib import Path
 
 import pytest
 
+from sb3_emix.cli import build_parser
+from sb3_emix.presets import PRESETS
+
 README = Path(__file__).resolve().parent.parent / "README.md"
+USAGE = Path(__file__).resolve().parent.parent / "docs" / "usage.md"
+NUMBERS = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten")
 
 
 def quickstart() -> str:
     section = README.read_text().split("## Quickstart", 1)[1]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def usage_section(heading: str) -> str:
+    return USAGE.read_text().split(f"\n## {heading}\n", 1)[1].split("\n## ", 1)[0]
 
 
 @pytest.mark.slow
@@ -21,3 +30,19 @@ def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch, capsys):
     exec(compile(quickstart(), "README.md quickstart", "exec"), {"__name__": "__main__"})
     assert "greedy team return" in capsys.readouterr().out
     assert (tmp_path / "emix_spread.zip").exists()
+
+
+def test_the_usage_doc_lists_every_command_of_the_parser_and_gives_each_a_section():
+    commands = set(build_parser()._subparsers._group_actions[0].choices)
+    section = usage_section("Command line")
+    sentence = re.search(r"has (\w+) commands: (.*?) \(", " ".join(section.split())).groups()
+    assert NUMBERS.index(sentence[0]) == len(commands), sentence
+    assert set(re.findall(r"`(\w+)`", sentence[1])) == commands, sentence[1]
+    assert set(re.findall(r"^### `sb3-emix (\w+)", section, re.M)) == commands
+
+
+def test_the_usage_doc_has_a_row_per_preset_with_its_env_and_timesteps():
+    rows = re.findall(r"^\| `([^`]+)` \| `([^`]+)`[^|]*\| ([\d,]+) \|", usage_section("Presets"), re.M)
+    assert [name for name, _, _ in rows] == list(PRESETS)
+    for name, env, timesteps in rows:
+        assert (env, int(timesteps.replace(",", ""))) == (PRESETS[name]["env"], PRESETS[name]["timesteps"]), name
