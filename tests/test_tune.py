@@ -303,6 +303,7 @@ def test_the_best_preset_written_by_tune_trains_with_train_preset_file(tmp_path,
     space.write_text(json.dumps({"gamma": 0.9, "mixer_embed_dim": [8], "exploration_fraction": [0.5]}))
     out = tmp_path / "tune"
     assert main(["tune", *TINY, "--n-trials", "2", "--search-space", str(space), "--output", str(out)]) == 0
+    assert "2/2" in capsys.readouterr().err  # Optuna's progress bar of trials, as docs/tuning.md says
     for name in ("trials.csv", "best_preset.json", "optimization_history.png", "param_importances.png"):
         assert (out / name).is_file(), name
     study = optuna.load_study(study_name="EMIX_climbing", storage=f"sqlite:///{(out / 'study.db').resolve()}")
