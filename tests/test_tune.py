@@ -365,6 +365,22 @@ def test_the_optimization_history_has_whole_trial_numbers_on_its_axis(tmp_path, 
     assert ticks["optimization_history.png"] and all(float(t).is_integer() for t in ticks["optimization_history.png"])
 
 
+def test_intermediate_values_give_each_trial_a_distinct_colour_in_the_lines_and_the_legend():
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    from sb3_emix.tune.report import plot_intermediate_values
+
+    study = optuna.create_study(direction="maximize")
+    for value in (1.0, 2.0, 3.0):
+        study.add_trial(optuna.trial.create_trial(value=value, intermediate_values={100: value / 2, 200: value}))
+    ax = plot_intermediate_values(study)
+    lines = [to_hex(line.get_color()) for line in ax.lines]
+    # tab10's first three hues (blue, orange, green), not tab20's blue and pale blue for trials 0 and 1.
+    assert lines == [to_hex(c) for c in colormaps["tab10"].colors[:3]]
+    assert [to_hex(h.get_color()) for h in ax.get_legend().legend_handles] == lines
+
+
 def test_search_space_overrides_drop_fix_and_replace_entries():
     space = make_search_space("EMIX", {"beta": None, "gamma": 0.95, "batch_size": [8, 16], "n_target_mixers": 3})
     assert "beta" not in space.distributions and "n_target_mixers" not in space.distributions

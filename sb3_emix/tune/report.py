@@ -50,6 +50,42 @@ def best_preset(study: optuna.Study) -> dict[str, Any]:
     }
 
 
+def trial_colours(n: int) -> list[tuple[float, float, float, float]]:
+    """
+    Colours for ``n`` trials' lines, the most distinct first: the ten hues of matplotlib's
+    qualitative ``tab10``, then their paler halves from ``tab20``, then again from the first.
+
+    :param n: the number of lines
+    :return: one RGBA colour per line
+    """
+    from matplotlib import colormaps
+
+    tab20 = colormaps["tab20"]
+    # tab20 pairs each tab10 hue (even index) with a paler one (odd index): Optuna colours trial i
+    # with tab20(i), so trials 0 and 1 were two blues.
+    order = [*range(0, 20, 2), *range(1, 20, 2)]
+    return [tab20(order[i % 20]) for i in range(n)]
+
+
+def plot_intermediate_values(study: optuna.Study) -> Any:
+    """
+    Optuna's plot of every trial's intermediate values, each trial in a colour of its own
+    (:func:`trial_colours`).
+
+    :param study: the study
+    :return: the matplotlib ``Axes``
+    """
+    from optuna.visualization import matplotlib as optuna_plots
+
+    with quiet_experimental():
+        ax = optuna_plots.plot_intermediate_values(study)
+    for line, colour in zip(ax.lines, trial_colours(len(ax.lines))):
+        line.set_color(colour)
+    if ax.get_legend() is not None:  # a legend copies the colours it was drawn with: draw it again
+        ax.legend(bbox_to_anchor=(1.05, 1), loc="upper left", borderaxespad=0.0)
+    return ax
+
+
 def write_reports(
     study: optuna.Study, out_dir: str | os.PathLike, wall_time_s: float | None = None, storage_url: str | None = None
 ) -> dict[str, Path]:
@@ -83,7 +119,7 @@ def write_reports(
 
     plots: dict[str, Any] = {
         "optimization_history.png": optuna_plots.plot_optimization_history,
-        "intermediate_values.png": optuna_plots.plot_intermediate_values,
+        "intermediate_values.png": plot_intermediate_values,
     }
     if len(complete) >= 2 and study.user_attrs["settings"]["search_space"]["distributions"]:
         # PED-ANOVA needs neither scikit-learn (fANOVA does) nor many trials.
