@@ -266,7 +266,14 @@ def train(args: argparse.Namespace) -> int:
     eval_env.close()
 
     title = f"{method} on {_run_name(args)} (seed {args.seed})"
-    plot_learning_curve(out_dir, untrained.return_mean, title=title, untrained_win_rate=untrained.win_rate)
+    plot_learning_curve(
+        out_dir,
+        untrained.return_mean,
+        title=title,
+        untrained_win_rate=untrained.win_rate,
+        final=trained,
+        final_step=model.num_timesteps,
+    )
     gif = None if args.no_gif else _record_run(model, spec, env_kwargs, out_dir, args.seed)
     summary = RunSummary(
         method=method,

@@ -120,6 +120,29 @@ def test_the_method_is_named_from_its_settings(settings, name):
     assert method_name(model_settings(settings)) == name
 
 
+def test_the_learning_curve_marks_the_final_greedy_evaluation_apart_from_evalcallbacks_last(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    from sb3_emix.evaluation import TeamEvaluation
+    from sb3_emix.plotting import plot_learning_curve
+
+    (tmp_path / "progress.csv").write_text("time/total_timesteps,rollout/ep_rew_mean\n1000,-150\n2000,-120\n")
+    results = np.array([[-130.0, -120.0, -110.0], [-100.0, -97.3, -94.6]])  # EvalCallback's last: -97.3
+    np.savez(tmp_path / "evaluations.npz", timesteps=np.array([1000, 2000]), results=results, successes=results < -100)
+    figures = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **kw: figures.append(fig))
+    final = TeamEvaluation(return_mean=-109.7, return_std=4.0, win_rate=0.25, n_episodes=20)
+    plot_learning_curve(tmp_path, -180.0, untrained_win_rate=0.0, final=final, final_step=2000)
+    returns, wins = figures[0].axes
+    legend = [t.get_text() for t in returns.get_legend().get_texts()]
+    assert "greedy evaluations during training (EvalCallback, mean, std of 3 episodes)" in legend
+    assert "final greedy evaluation (20 episodes): -109.7" in legend
+    assert [t.get_text() for t in returns.texts] == ["-109.7"]  # the value beside its marker
+    star = [line for line in returns.lines if line.get_marker() == "*"]
+    assert len(star) == 1 and list(star[0].get_xdata()) == [2000] and list(star[0].get_ydata()) == [-109.7]
+    assert "final greedy evaluation (20 episodes): 25.0%" in [t.get_text() for t in wins.get_legend().get_texts()]
+
+
 def test_a_qmix_run_is_titled_and_summarised_as_qmix(tmp_path, monkeypatch):
     titles = []
     plot = commands.plot_learning_curve
