@@ -500,6 +500,7 @@ def tune(args: argparse.Namespace) -> int:
             heartbeat_interval=args.heartbeat_interval,
             device=args.device,
             overlap_learning=_overlap_learning(args, runs_at_once=args.n_jobs),
+            preset_name=_preset_name(args),
         )
     except tuning.TuneError as error:
         raise CLIError(str(error)) from error

@@ -304,6 +304,7 @@ def test_the_best_preset_written_by_tune_trains_with_train_preset_file(tmp_path,
     out = tmp_path / "tune"
     assert main(["tune", *TINY, "--n-trials", "2", "--search-space", str(space), "--output", str(out)]) == 0
     assert "2/2" in capsys.readouterr().err  # Optuna's progress bar of trials, as docs/tuning.md says
+    assert {json.loads(f.read_text())["preset"] for f in out.glob("trials/*/summary.json")} == {"climbing"}
     for name in ("trials.csv", "best_preset.json", "optimization_history.png", "param_importances.png"):
         assert (out / name).is_file(), name
     study = optuna.load_study(study_name="EMIX_climbing", storage=f"sqlite:///{(out / 'study.db').resolve()}")
@@ -603,6 +604,7 @@ def test_each_complete_trial_writes_a_run_summary_that_compare_reads(tmp_path):
     assert [f.name for f in folders] == [str(t.number) for t in complete] and complete
     summaries = [RunSummary.read(folder) for folder in folders]
     for summary, trial in zip(summaries, complete):
+        assert summary.preset == "climbing" and summary.task == "climbing"  # as sb3-emix train records it
         assert summary.trained_return_mean == pytest.approx(trial.value)
         assert summary.method == trial.user_attrs["method"]
         assert summary.settings["params"] == json.loads(json.dumps(trial.params))

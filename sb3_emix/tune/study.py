@@ -127,6 +127,7 @@ class TrialRun(NamedTuple):
     :param device: torch device
     :param overlap_learning: each trial's ``EMIX(overlap_learning=...)``
     :param output: the study's folder, where each complete trial writes ``trials/<number>/summary.json``
+    :param preset: the preset's name, for those summaries (``None``: an env without a preset)
     """
 
     n_trials: int
@@ -137,6 +138,7 @@ class TrialRun(NamedTuple):
     device: str
     overlap_learning: bool = False
     output: str | None = None
+    preset: str | None = None
 
 
 class _Objective:
@@ -194,7 +196,7 @@ class _Objective:
         wins = callback.evaluations_successes
         summary = RunSummary(
             method=trial.user_attrs["method"],
-            preset=None,
+            preset=run.preset,
             env=preset["env"],
             timesteps=run.timesteps,
             seed=run.seed,
@@ -328,6 +330,7 @@ def optimize(
     device: str = "cpu",
     overlap_learning: bool = False,
     show_progress_bar: bool = True,
+    preset_name: str | None = None,
 ) -> optuna.Study:
     """
     Run (or resume, or join) an Optuna study of ``method`` on ``preset`` until it has
@@ -362,22 +365,25 @@ def optimize(
         the calling script must guard its entry point (``if __name__ == "__main__":``);
         ``sb3-emix tune`` turns it on where the cores allow
     :param show_progress_bar: show Optuna's progress bar of trials
+    :param preset_name: the preset's name the trials' ``summary.json`` record (default: ``preset``
+        when it is a name, else ``None``), as ``sb3-emix train`` records it, so that ``sb3-emix
+        compare`` takes trials and trained runs of one preset for one task
     :return: the study
     """
     if isinstance(preset, str):
         try:
-            preset_name, preset = preset, get_preset(preset)
+            task, preset, preset_name = preset, get_preset(preset), preset_name or preset
         except KeyError as error:
             raise TuneError(error.args[0]) from error
     else:
         preset = complete_preset(dict(preset))
-        preset_name = str(preset["env"]).rsplit(":", 1)[-1]
+        task = str(preset["env"]).rsplit(":", 1)[-1]
     for name, value in (("n_trials", n_trials), ("n_jobs", n_jobs), ("n_evaluations", n_evaluations)):
         if value < (0 if name == "n_trials" else 1):
             raise TuneError(f"{name} must be {'>= 0' if name == 'n_trials' else 'positive'}, got {value}")
     space = make_search_space(method, search_space)
     timesteps = timesteps or preset["timesteps"]
-    study_name = study_name or f"{method}_{preset_name}"
+    study_name = study_name or f"{method}_{task}"
     out_dir = Path(output or f"runs/tune_{study_name}")
     if storage is None:
         out_dir.mkdir(parents=True, exist_ok=True)  # the default storage's file goes there
@@ -422,7 +428,9 @@ def optimize(
     # A trial of a worker that died before this one started is retried now, not after a trial.
     with quiet_experimental():
         optuna.storages.fail_stale_trials(study)
-    run = TrialRun(n_trials, timesteps, n_evaluations, eval_episodes, seed, device, overlap_learning, str(out_dir))
+    run = TrialRun(
+        n_trials, timesteps, n_evaluations, eval_episodes, seed, device, overlap_learning, str(out_dir), preset_name
+    )
     objective = _Objective(preset, method, space, run)
     while True:
         remaining = n_trials - counted_trials(study)
