@@ -20,7 +20,14 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_emix.compare import compare, comparison_table, plot_comparison, scores_from_run_folders
+from sb3_emix.compare import (
+    check_two_runs_per_method,
+    compare,
+    comparison_table,
+    plot_comparison,
+    read_run_folders,
+    scores_from_run_folders,
+)
 from sb3_emix.emix import EMIX
 from sb3_emix.evaluation import TeamEvaluation, evaluate_team
 from sb3_emix.plotting import plot_learning_curve
@@ -395,6 +402,7 @@ def compare_command(args: argparse.Namespace) -> int:
     """
     try:
         scores, task, metric = scores_from_run_folders(args.runs)
+        check_two_runs_per_method(read_run_folders(args.runs))
         baseline = args.baseline or next(iter(scores))
         result = compare(scores, baseline, task=task)
     except (ImportError, ValueError) as error:

@@ -8,12 +8,14 @@ rliable comes with the ``compare`` extra (``pip install -e ".[compare]"``).
 
 from __future__ import annotations
 
+import shlex
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypedDict
 
 import numpy as np
 
+from sb3_emix.presets import METHODS
 from sb3_emix.run import RunSummary
 
 # Bootstrap resamples: rliable's examples use 50,000; 2,000 keeps a CLI call to seconds, and the
@@ -162,6 +164,77 @@ def comparison_table(result: Comparison) -> str:
     return "\n".join(lines)
 
 
+def read_run_folders(folders: Sequence[str | Path]) -> list[RunSummary]:
+    """
+    The summaries of ``sb3-emix train`` run folders of one task and one budget.
+
+    :param folders: run folders, each with the ``summary.json`` of :class:`~sb3_emix.run.RunSummary`
+        (``sb3-emix train``'s, or a tune trial's)
+    :return: one summary per folder, in order
+    :raises ValueError: a folder is not a run, or the runs differ in task or budget
+    """
+    summaries = [RunSummary.read(folder) for folder in folders]
+    tasks = sorted({s.task for s in summaries})
+    if len(tasks) > 1:
+        raise ValueError(f"the run folders are of different tasks {tasks}: compare one task at a time")
+    budgets = sorted({s.timesteps for s in summaries})
+    if len(budgets) > 1:
+        raise ValueError(f"the run folders have different budgets {budgets} (timesteps): compare runs of one budget")
+    return summaries
+
+
+def another_seed_command(summary: RunSummary) -> str | None:
+    """
+    The ``sb3-emix train`` command that trains a run again with the next seed, into a folder of
+    its own: the run's own command line with ``--seed`` replaced and ``--output`` left out, else
+    (a tune trial's) one from its preset, method and budget.
+
+    :param summary: the run
+    :return: the command, or ``None`` for settings no command line names (a tune trial's)
+    """
+    seed = ["--seed", str(summary.seed + 1)]
+    if summary.command:
+        words, kept = shlex.split(summary.command), []
+        skip_value = False
+        for word in words:
+            if skip_value:
+                skip_value = False
+            elif word in ("--seed", "--output"):
+                skip_value = True
+            elif not word.startswith(("--seed=", "--output=")) and word not in ("--overwrite", "--resume"):
+                kept.append(word)
+        return shlex.join([*kept, *seed])
+    if summary.method not in METHODS:
+        return None
+    where = ["--preset", summary.preset] if summary.preset else ["--env", summary.env]
+    budget = ["--timesteps", str(summary.timesteps)]
+    return shlex.join(["sb3-emix", "train", *where, "--method", summary.method, *budget, *seed])
+
+
+def check_two_runs_per_method(summaries: Sequence[RunSummary]) -> None:
+    """
+    Refuse a comparison where a method has a single run, saying how to train another seed.
+
+    :param summaries: the runs compared
+    :raises ValueError: a method has one run
+    """
+    by_method: dict[str, list[RunSummary]] = {}
+    for summary in summaries:
+        by_method.setdefault(summary.method, []).append(summary)
+    single = [runs[0] for runs in by_method.values() if len(runs) < 2]
+    if not single:
+        return
+    hints = []
+    for run in single:
+        command = another_seed_command(run)
+        how = f"`{command}`" if command else f"its settings with --seed {run.seed + 1}"
+        hints.append(f"{run.method} (one run, seed {run.seed}): {how}")
+    raise ValueError(
+        "each method needs at least 2 runs (seeds) to compare; train another seed and pass its run folder too: "
+        + "; ".join(hints)
+    )
+
+
 def scores_from_run_folders(folders: Sequence[str | Path]) -> tuple[dict[str, list[float]], str, str]:
     """
     The final greedy scores of ``sb3-emix train`` run folders, grouped by method: the win rate
@@ -173,16 +246,10 @@ def scores_from_run_folders(folders: Sequence[str | Path]) -> tuple[dict[str, li
         ``"team return"``)
     :raises ValueError: a folder is not a run, or the runs differ in task or budget
     """
-    summaries = [RunSummary.read(folder) for folder in folders]
-    tasks = {s.task for s in summaries}
-    if len(tasks) > 1:
-        raise ValueError(f"the run folders are of different tasks {sorted(tasks)}: compare one task at a time")
-    budgets = sorted({s.timesteps for s in summaries})
-    if len(budgets) > 1:
-        raise ValueError(f"the run folders have different budgets {budgets} (timesteps): compare runs of one budget")
+    summaries = read_run_folders(folders)
     wins = all(s.trained_win_rate is not None for s in summaries)
     scores: dict[str, list[float]] = {}
     for summary in summaries:
         value = 100 * summary.trained_win_rate if wins else summary.trained_return_mean
         scores.setdefault(summary.method, []).append(float(value))
-    return scores, tasks.pop() if tasks else "", "win rate (%)" if wins else "team return"
+    return scores, summaries[0].task if summaries else "", "win rate (%)" if wins else "team return"

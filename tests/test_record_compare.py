@@ -70,8 +70,9 @@ def test_the_main_job_writes_a_gif_of_the_trained_policy_unless_told_not_to(tmp_
 def run_folder(tmp_path, name: str, method: str, value: float, preset: str = "climbing", **extra):
     folder = tmp_path / name
     folder.mkdir()
-    summary = {"method": method, "trained_return_mean": value, "preset": preset, "timesteps": 5000, **extra}
+    summary = {"method": method, "trained_return_mean": value, "preset": preset, "timesteps": 5000}
     summary.update(env="sb3_emix.envs:climbing_game", seed=0, trained_return_std=0.0, n_updates=1)
+    summary.update(extra)
     (folder / "summary.json").write_text(json.dumps(summary))
     return folder
 
@@ -117,6 +118,21 @@ def test_compare_ranks_smax_runs_by_their_win_rate(tmp_path, capsys):
     )
     assert main(["compare", *map(str, folders), "--baseline", "QMIX", "--output", str(tmp_path / "c")]) == 0
     assert "Final greedy win rate (%) of each run, smax-3m" in capsys.readouterr().out
+
+
+def test_compare_with_one_run_of_a_method_says_how_to_train_another_seed(tmp_path, capsys):
+    command = "sb3-emix train --preset climbing --method QMIX --output runs/q --overwrite --seed 0"
+    folders = [run_folder(tmp_path, "q0", "QMIX", 5.0, command=command)]
+    folders += [run_folder(tmp_path, f"e{i}", "EMIX", 7.0, seed=i) for i in range(2)]
+    folders += [run_folder(tmp_path, "v0", "VDN", 3.0, seed=2)]
+    assert main(["compare", *map(str, folders), "--output", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "each method needs at least 2 runs (seeds)" in err
+    # The run's own command with the next seed and no --output (nor --overwrite): a folder of its own.
+    assert "QMIX (one run, seed 0): `sb3-emix train --preset climbing --method QMIX --seed 1`" in err
+    # Without a command line (a summary of an older or other writer): one from its preset and budget.
+    assert "VDN (one run, seed 2): `sb3-emix train --preset climbing --method VDN --timesteps 5000 --seed 3`" in err
+    assert "EMIX (one run" not in err and not (tmp_path / "c").exists()
 
 
 def test_compare_refuses_runs_of_different_budgets(tmp_path):
