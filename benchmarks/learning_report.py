@@ -1,15 +1,30 @@
-"""The learning benchmark's reports from its per-run CSVs: the combined CSV, plots and ``results.md``."""
+"""The learning benchmark's reports from its per-run CSVs: the combined CSV, plots and ``results.md``;
+run as a script, its rows as marl-eval's JSON::
+
+    python benchmarks/learning_report.py benchmarks/results/smax --marl-eval smax_marl_eval.json
+"""
 
 from __future__ import annotations
 
+import argparse
 import csv
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from learning_runs import BENCH_METHODS, CSV_FIELDS, DIAGNOSTICS, format_cell, read_run_csv, run_csv_path
+
+from sb3_emix.marl_eval import MarlEvalRun, MarlEvalStep, environment_name, write_marl_eval
+from sb3_emix.presets import PRESETS
+
+# What marl_eval_runs' values are, said where the file is written and in benchmarks/README.md.
+MARL_EVAL_VALUES = (
+    "learning.csv keeps each evaluation's mean return only, so every 'return' list, absolute_metrics' "
+    "too (the run's last evaluation), holds one value, that mean"
+)
 
 # Two-sided 95% quantiles t_{0.975, df} of Student's t distribution (the benchmark runs without
 # scipy; the paired section's Wilcoxon test takes it from the compare extra); between the listed
@@ -513,3 +528,75 @@ def write_reports(
     print(table)
     print(f"Written: {out_dir}/learning.csv, learning_<task>.png, energy_ratio.png, results.md")
     return True
+
+
+def marl_eval_runs(rows: Sequence[dict[str, Any]]) -> list[MarlEvalRun]:
+    """
+    The benchmark's runs for marl-eval's JSON (:mod:`sb3_emix.marl_eval`): each row one
+    evaluation (``step_count`` its timesteps, ``elapsed_time`` its ``wall_time_s``), whose
+    ``return`` is one value, the evaluation's mean (the CSV keeps no per-episode returns), with
+    ``eval_win_rate`` as ``win_rate`` where the run has one; ``absolute_metrics`` is the run's
+    last evaluation, the final return of :func:`results_table`.
+
+    :param rows: rows of :func:`collect_rows` (or :func:`read_run_csv`)
+    :return: one run per (task, method, seed), in the order the rows first name them
+    """
+    by_run: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
+    for row in rows:
+        by_run.setdefault((row["task"], row["method"], row["seed"]), []).append(row)
+    runs = []
+    for (task, method, seed), run_rows in by_run.items():
+        steps = [
+            MarlEvalStep(
+                step_count=row["timesteps"],
+                returns=[row["eval_return_mean"]],
+                win_rate=None if math.isnan(row.get("eval_win_rate", math.nan)) else row["eval_win_rate"],
+                elapsed_time=None if math.isnan(row.get("wall_time_s", math.nan)) else row["wall_time_s"],
+            )
+            for row in sorted(run_rows, key=lambda r: r["timesteps"])
+        ]
+        environment = environment_name(PRESETS[task]["env"]) if task in PRESETS else task
+        runs.append(MarlEvalRun(environment, task, method, seed, steps, steps[-1]))
+    return runs
+
+
+def all_rows(out_dir: Path) -> list[dict[str, Any]]:
+    """
+    Every row of a benchmark folder: its per-run CSVs (``runs/<task>/*.csv``), else its
+    ``learning.csv``.
+
+    :param out_dir: the benchmark's output folder
+    :return: the rows, run after run
+    :raises FileNotFoundError: the folder has neither
+    """
+    run_csvs = sorted((out_dir / "runs").glob("*/*.csv"))
+    if run_csvs:
+        return [row for path in run_csvs for row in read_run_csv(path)]
+    if (out_dir / "learning.csv").is_file():
+        return read_run_csv(out_dir / "learning.csv")
+    raise FileNotFoundError(f"{out_dir} has no runs/<task>/*.csv and no learning.csv")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """
+    Write a benchmark folder's rows as marl-eval's JSON.
+
+    :param argv: command-line arguments without the program name (default ``sys.argv[1:]``)
+    :return: exit status: 0, or 2 for a folder without rows
+    """
+    parser = argparse.ArgumentParser(description="The learning benchmark's rows as marl-eval's JSON.")
+    parser.add_argument("out", help="the benchmark's output folder (with runs/ or learning.csv)")
+    parser.add_argument("--marl-eval", metavar="FILE", required=True, help="the JSON file to write")
+    args = parser.parse_args(argv)
+    try:
+        rows = all_rows(Path(args.out))
+    except FileNotFoundError as error:
+        parser.error(str(error))
+    runs = marl_eval_runs(rows)
+    path = write_marl_eval(runs, args.marl_eval)
+    print(f"marl-eval JSON: {path} ({len(runs)} runs; {MARL_EVAL_VALUES})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

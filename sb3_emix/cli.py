@@ -257,6 +257,12 @@ def build_parser() -> argparse.ArgumentParser:
     compare_parser.add_argument("runs", nargs="+", help="run folders of sb3-emix train (one task)")
     compare_parser.add_argument("--baseline", help="method to compare against (default: the first run's)")
     compare_parser.add_argument("--output", default=".", help="folder for comparison.png (default .)")
+    compare_parser.add_argument(
+        "--marl-eval",
+        metavar="FILE",
+        help="also write the runs' greedy evaluations as marl-eval's JSON (environment -> task -> method -> "
+        "seed_N -> step_k), for InstaDeep's marl-eval tools; docs/usage.md",
+    )
     compare_parser.set_defaults(func=compare_command)
 
     presets_parser = commands.add_parser("presets", help="list the task presets")

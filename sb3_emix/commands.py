@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecEnv
@@ -30,6 +29,7 @@ from sb3_emix.compare import (
 )
 from sb3_emix.emix import EMIX
 from sb3_emix.evaluation import TeamEvaluation, evaluate_team
+from sb3_emix.marl_eval import RUN_FOLDER_VALUES, run_from_folder, write_marl_eval
 from sb3_emix.plotting import plot_learning_curve
 from sb3_emix.presets import (
     DEFAULT_TIMESTEPS,
@@ -46,6 +46,7 @@ from sb3_emix.record import RecordError, record
 from sb3_emix.run import (
     RunSummary,
     SaveRun,
+    TimedEvalCallback,
     build_run,
     clear_run_folder,
     env_module,
@@ -233,7 +234,7 @@ def train(args: argparse.Namespace) -> int:
     print(f"Untrained greedy {untrained.describe()}")
     # eval_freq counts callback calls, one per step of all n_envs copies.
     eval_every = min(max(timesteps // 10, 1000), timesteps)
-    eval_callback = EvalCallback(
+    eval_callback = TimedEvalCallback(
         eval_env,
         n_eval_episodes=args.eval_episodes,
         eval_freq=max(1, eval_every // run.train_env.num_envs),
@@ -402,10 +403,14 @@ def compare_command(args: argparse.Namespace) -> int:
     """
     try:
         scores, task, metric = scores_from_run_folders(args.runs)
+        if args.marl_eval:
+            # Before the comparison, which needs two runs per method: the file does not.
+            path = write_marl_eval([run_from_folder(folder) for folder in args.runs], args.marl_eval)
+            print(f"marl-eval JSON: {path} ({len(args.runs)} runs; {RUN_FOLDER_VALUES})")
         check_two_runs_per_method(read_run_folders(args.runs))
         baseline = args.baseline or next(iter(scores))
         result = compare(scores, baseline, task=task)
-    except (ImportError, ValueError) as error:
+    except (ImportError, ValueError, OSError) as error:
         raise CLIError(str(error)) from error
     print(f"Final greedy {metric} of each run, {task}:")
     print(comparison_table(result))

@@ -12,12 +12,13 @@ import dataclasses
 import inspect
 import io
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import EMIX
@@ -265,6 +266,33 @@ class SaveRun(BaseCallback):
         return True
 
 
+class TimedEvalCallback(EvalCallback):
+    """
+    SB3's ``EvalCallback`` that also keeps, as ``elapsed_s`` in ``evaluations.npz``, the seconds
+    of training (since ``learn`` began, earlier evaluations included) at which each evaluation
+    started: marl-eval's ``elapsed_time`` (:mod:`sb3_emix.marl_eval`).
+
+    :param args: ``EvalCallback``'s arguments
+    :param kwargs: its keyword arguments
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.evaluations_elapsed: list[float] = []
+
+    def _on_step(self) -> bool:
+        n_evaluations = len(self.evaluations_timesteps)
+        started = time.time_ns()
+        keep_going = super()._on_step()
+        if self.log_path is not None and len(self.evaluations_timesteps) > n_evaluations:
+            self.evaluations_elapsed.append((started - self.model.start_time) / 1e9)  # SB3's clock, in ns
+            path = f"{self.log_path}.npz"  # np.savez's name for EvalCallback's log_path
+            with np.load(path) as written:
+                arrays = dict(written)
+            np.savez(path, **arrays, elapsed_s=np.array(self.evaluations_elapsed))
+        return keep_going
+
+
 def merge_progress(old_csv: str | None, path: Path) -> None:
     """
     Put the rows of a resumed run's earlier ``progress.csv`` before the new ones (SB3's logger
@@ -298,5 +326,11 @@ def merge_evaluations(old: dict[str, np.ndarray] | None, path: Path) -> None:
         np.savez(path, **old)
         return
     new = dict(np.load(path))
+    if "elapsed_s" in new:
+        if "elapsed_s" in old and old["elapsed_s"].size:
+            # The resumed run goes on from the checkpoint of the earlier one's last evaluation.
+            new["elapsed_s"] = new["elapsed_s"] + old["elapsed_s"][-1]
+        else:
+            del new["elapsed_s"]  # the earlier evaluations' times are unknown
     merged = {k: np.concatenate([old[k], new[k]]) for k in new if k in old and old[k].size and new[k].size}
     np.savez(path, **{**new, **merged})

@@ -133,6 +133,44 @@ def test_the_learning_report_pairs_runs_by_seed():
     assert "| t | 0.000 | 3.000 | EMIX-scaled | 5 | +3.000 [+1.037, +4.963] | 0.0625 |" in table
 
 
+def test_the_learning_report_writes_its_rows_as_marl_eval_json_with_one_mean_per_evaluation(tmp_path, capsys):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_report
+
+    nan = float("nan")
+    rows = []
+    for method, seed in (("QMIX", 0), ("EMIX", 2)):
+        # Out of order: the export sorts a run's evaluations by step.
+        for step, ret, win, wall in (
+            (50_000, 7.5 + seed, 0.25, 30.0),
+            (0, 1.5, 0.0, 2.0),
+            (100_000, 15.0 - seed, 0.5, 61.0),
+        ):
+            row = dict(task="smax-3m", method=method, seed=seed, timesteps=step, eval_return_mean=ret)
+            row.update(
+                eval_return_std=1.0, eval_win_rate=win, energy_ratio=nan, surprise_to_reward=nan, wall_time_s=wall
+            )
+            rows.append(row)
+    rows.append({**rows[0], "task": "climbing", "eval_win_rate": nan})
+    bench = tmp_path / "bench"
+    bench.mkdir()
+    learning_report.write_combined_csv(rows, bench / "learning.csv")
+    out = tmp_path / "marl_eval.json"
+    assert learning_report.main([str(bench), "--marl-eval", str(out)]) == 0
+    assert "holds one value, that mean" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert sorted(data) == ["matrix_games", "smax"]
+    emix = data["smax"]["smax-3m"]["EMIX"]["seed_2"]
+    # Steps in the order of training, from step_0 (the untrained evaluation at 0 steps).
+    assert list(emix) == ["step_0", "step_1", "step_2", "absolute_metrics"]
+    assert emix["step_0"] == {"step_count": 0, "elapsed_time": 2.0, "return": [1.5], "win_rate": [0.0]}
+    assert emix["step_1"] == {"step_count": 50_000, "elapsed_time": 30.0, "return": [9.5], "win_rate": [0.25]}
+    assert emix["absolute_metrics"] == {"return": [13.0], "win_rate": [0.5]}  # the last evaluation
+    assert data["smax"]["smax-3m"]["QMIX"]["seed_0"]["absolute_metrics"]["return"] == [15.0]
+    climbing = data["matrix_games"]["climbing"]["QMIX"]["seed_0"]
+    assert climbing["step_0"] == {"step_count": 50_000, "elapsed_time": 30.0, "return": [7.5]}  # no wins: no win_rate
+
+
 def test_paired_ratio_is_the_median_of_the_per_round_ratios():
     module = load_throughput()
     ratio = module.paired_ratio([2.0, 3.0, 8.0], [1.0, 1.0, 2.0])

@@ -396,6 +396,10 @@ def test_train_resume_continues_the_run_from_its_model_and_buffer(tmp_path, caps
     assert resumed["untrained_return_mean"] == first["untrained_return_mean"]
     evaluations = np.load(run / "evaluations.npz")
     assert list(evaluations["timesteps"]) == sorted(evaluations["timesteps"]) and evaluations["timesteps"][-1] == 80
+    # Seconds of training at each evaluation (marl-eval's elapsed_time), going on across the resume.
+    assert len(evaluations["elapsed_s"]) == len(evaluations["timesteps"]) and np.all(
+        np.diff(evaluations["elapsed_s"]) > 0
+    )
     steps = [
         int(r["time/total_timesteps"])
         for r in csv.DictReader((run / "progress.csv").open())

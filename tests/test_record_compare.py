@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import imageio.v3 as iio
 import numpy as np
@@ -13,6 +14,7 @@ from toy_env import ToyEnv
 from sb3_emix import EMIX
 from sb3_emix.cli import main
 from sb3_emix.compare import compare, comparison_table, scores_from_run_folders
+from sb3_emix.marl_eval import environment_name
 from sb3_emix.record import RecordError, record
 
 
@@ -148,3 +150,73 @@ def test_compare_refuses_folders_that_are_not_runs_or_mix_tasks(tmp_path, capsys
     mixed = [run_folder(tmp_path, "a", "QMIX", 1.0), run_folder(tmp_path, "b", "QMIX", 2.0, preset="penalty")]
     with pytest.raises(ValueError, match="different tasks"):
         scores_from_run_folders(mixed)
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    """Two seeds of QMIX and of EMIX on 5-step simple_spread: two evaluations each, no gradient step."""
+    root = tmp_path_factory.mktemp("runs")
+    folders = []
+    for method, seed in (("QMIX", 0), ("QMIX", 1), ("EMIX", 0), ("EMIX", 1)):
+        folder = root / f"{method}{seed}"
+        argv = ["train", "--preset", "simple_spread", "--env-kwargs", '{"max_cycles": 5}', "--timesteps", "2000"]
+        argv += ["--n-envs", "4", "--eval-episodes", "3", "--learning-starts", "1000000", "--no-gif"]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # no gradient step is wanted here
+            assert (
+                main([*argv, "--method", method, "--seed", str(seed), "--no-overlap-learning", "--output", str(folder)])
+                == 0
+            )
+        folders.append(folder)
+    return folders
+
+
+def test_compare_writes_marl_eval_json_with_the_numbers_of_the_run_folders(tiny_runs, tmp_path, capsys):
+    out = tmp_path / "marl_eval.json"
+    assert main(["compare", *map(str, tiny_runs), "--marl-eval", str(out), "--output", str(tmp_path)]) == 0
+    assert f"marl-eval JSON: {out} (4 runs; steps: each episode's return" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    # environment -> task -> algorithm -> seed_N -> step_k / absolute_metrics
+    assert list(data) == ["mpe"] and list(data["mpe"]) == ["simple_spread"]
+    algorithms = data["mpe"]["simple_spread"]
+    assert sorted(algorithms) == ["EMIX", "QMIX"] and all(
+        sorted(a) == ["seed_0", "seed_1"] for a in algorithms.values()
+    )
+    for folder in tiny_runs:
+        summary = json.loads((folder / "summary.json").read_text())
+        evaluations = np.load(folder / "evaluations.npz")
+        run = algorithms[summary["method"]][f"seed_{summary['seed']}"]
+        assert list(run) == ["step_0", "step_1", "absolute_metrics"]
+        for k, steps in enumerate(evaluations["timesteps"]):
+            step = run[f"step_{k}"]
+            assert list(step) == ["step_count", "elapsed_time", "return"]
+            assert type(step["step_count"]) is int and step["step_count"] == steps == 1000 * (k + 1)
+            assert step["return"] == evaluations["results"][k].tolist() and len(step["return"]) == 3
+            assert step["elapsed_time"] == evaluations["elapsed_s"][k] > 0
+        assert run["step_0"]["return"] != run["step_1"]["return"]
+        assert run["absolute_metrics"] == {"return": [summary["trained_return_mean"]]}
+
+
+def test_marl_eval_json_has_win_rates_where_runs_have_them_and_is_written_with_one_run(tmp_path, capsys):
+    folder = run_folder(tmp_path, "s", "EMIX (beta=0.02, n_target_mixers=3)", 12.0, preset="smax-3m", seed=4)
+    summary = json.loads((folder / "summary.json").read_text())
+    summary.update(env="sb3_emix.envs:smax", trained_win_rate=0.75)
+    (folder / "summary.json").write_text(json.dumps(summary))
+    results = np.array([[1.0, 3.0], [20.0, 18.0]])
+    np.savez(folder / "evaluations.npz", timesteps=[500, 1000], results=results, successes=results > 10)
+    out = tmp_path / "m.json"
+    # One run cannot be compared, but marl-eval's file needs no two.
+    assert main(["compare", str(folder), "--marl-eval", str(out), "--output", str(tmp_path)]) == 2
+    assert "one run, seed 4" in capsys.readouterr().err
+    run = json.loads(out.read_text())["smax"]["smax-3m"]["EMIX (beta=0.02; n_target_mixers=3)"]["seed_4"]
+    # Without elapsed_s (a folder written before it was recorded) the steps have no elapsed_time.
+    assert run["step_0"] == {"step_count": 500, "return": [1.0, 3.0], "win_rate": [0.0]}
+    assert run["step_1"] == {"step_count": 1000, "return": [20.0, 18.0], "win_rate": [1.0]}
+    assert run["absolute_metrics"] == {"return": [12.0], "win_rate": [0.75]}
+
+
+def test_marl_eval_names_the_environment_by_the_module_of_the_env():
+    assert environment_name("sb3_emix.envs:simple_spread") == "mpe"
+    assert environment_name("sb3_emix.envs:smax") == "smax"
+    assert environment_name("sb3_emix.envs:climbing_game") == "matrix_games"
+    assert environment_name("mymodule:make_env") == "mymodule"

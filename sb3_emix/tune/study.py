@@ -14,12 +14,11 @@ import numpy as np
 import optuna
 from optuna.distributions import CategoricalDistribution
 from optuna.trial import FrozenTrial, TrialState
-from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import EMIX
 from sb3_emix.presets import complete_preset, get_preset, make_env, method_name, preset_to_jsonable
-from sb3_emix.run import RunSummary, build_run, env_module, jsonable
+from sb3_emix.run import RunSummary, TimedEvalCallback, build_run, env_module, jsonable
 from sb3_emix.tune.report import write_reports
 from sb3_emix.tune.space import (
     EMIX_DEFAULTS,
@@ -45,7 +44,7 @@ EVAL_SEED_OFFSET = 10_000
 TRIAL_ERRORS: tuple[type[Exception], ...] = (ValueError, RuntimeError, FloatingPointError)
 
 
-class TrialEvalCallback(EvalCallback):
+class TrialEvalCallback(TimedEvalCallback):
     """
     Greedy evaluations every ``eval_freq`` steps, each reported to the Optuna trial; stops
     training when the pruner says so (the RL Zoo's ``TrialEvalCallback``). The evaluation env is
