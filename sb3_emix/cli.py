@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--log-interval",
         type=_positive_int,
         default=DEFAULT_LOG_INTERVAL,
-        help=f"log every this many episodes (default {DEFAULT_LOG_INTERVAL}: 16 tables in the default 100k steps)",
+        help=f"log every this many episodes (default {DEFAULT_LOG_INTERVAL}: 80 tables in the default 100k steps)",
     )
     # Shown: both count episodes, not steps (unlike DQN), and a short run must fill them first.
     train_parser.add_argument(
@@ -269,6 +269,12 @@ def build_parser() -> argparse.ArgumentParser:
     compare_parser.add_argument("runs", nargs="+", help="run folders of sb3-emix train (one task)")
     compare_parser.add_argument("--baseline", help="method to compare against (default: the first run's)")
     compare_parser.add_argument("--output", default=".", help="folder for comparison.png (default .)")
+    compare_parser.add_argument(
+        "--marl-eval",
+        metavar="FILE",
+        help="also write the runs' greedy evaluations as marl-eval's JSON (environment -> task -> method -> "
+        "seed_N -> step_k), for InstaDeep's marl-eval tools; docs/usage.md",
+    )
     compare_parser.set_defaults(func=compare_command)
 
     push_parser = commands.add_parser(

@@ -17,14 +17,21 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.logger import Logger, configure, make_output_format
 from stable_baselines3.common.utils import get_device, get_latest_run_id
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_emix.compare import compare, comparison_table, plot_comparison, scores_from_run_folders
+from sb3_emix.compare import (
+    check_two_runs_per_method,
+    compare,
+    comparison_table,
+    plot_comparison,
+    read_run_folders,
+    scores_from_run_folders,
+)
 from sb3_emix.emix import EMIX
 from sb3_emix.evaluation import TeamEvaluation, evaluate_team
+from sb3_emix.marl_eval import RUN_FOLDER_VALUES, run_from_folder, write_marl_eval
 from sb3_emix.plotting import plot_learning_curve
 from sb3_emix.presets import (
     DEFAULT_TIMESTEPS,
@@ -41,6 +48,7 @@ from sb3_emix.record import RecordError, record
 from sb3_emix.run import (
     RunSummary,
     SaveRun,
+    TimedEvalCallback,
     build_run,
     clear_run_folder,
     env_module,
@@ -292,7 +300,7 @@ def train(args: argparse.Namespace) -> int:
     print(f"Untrained greedy {untrained.describe()}")
     # eval_freq counts callback calls, one per step of all n_envs copies.
     eval_every = min(max(timesteps // 10, 1000), timesteps)
-    eval_callback = EvalCallback(
+    eval_callback = TimedEvalCallback(
         eval_env,
         n_eval_episodes=args.eval_episodes,
         eval_freq=max(1, eval_every // run.train_env.num_envs),
@@ -333,7 +341,14 @@ def train(args: argparse.Namespace) -> int:
     eval_env.close()
 
     title = f"{method} on {_run_name(args)} (seed {args.seed})"
-    plot_learning_curve(out_dir, untrained.return_mean, title=title, untrained_win_rate=untrained.win_rate)
+    plot_learning_curve(
+        out_dir,
+        untrained.return_mean,
+        title=title,
+        untrained_win_rate=untrained.win_rate,
+        final=trained,
+        final_step=model.num_timesteps,
+    )
     gif = None if args.no_gif else _record_run(model, spec, env_kwargs, out_dir, args.seed)
     summary = RunSummary(
         method=method,
@@ -477,9 +492,14 @@ def compare_command(args: argparse.Namespace) -> int:
     """
     try:
         scores, task, metric = scores_from_run_folders(args.runs)
+        if args.marl_eval:
+            # Before the comparison, which needs two runs per method: the file does not.
+            path = write_marl_eval([run_from_folder(folder) for folder in args.runs], args.marl_eval)
+            print(f"marl-eval JSON: {path} ({len(args.runs)} runs; {RUN_FOLDER_VALUES})")
+        check_two_runs_per_method(read_run_folders(args.runs))
         baseline = args.baseline or next(iter(scores))
         result = compare(scores, baseline, task=task)
-    except (ImportError, ValueError) as error:
+    except (ImportError, ValueError, OSError) as error:
         raise CLIError(str(error)) from error
     print(f"Final greedy {metric} of each run, {task}:")
     print(comparison_table(result))
@@ -603,6 +623,7 @@ def tune(args: argparse.Namespace) -> int:
             heartbeat_interval=args.heartbeat_interval,
             device=args.device,
             overlap_learning=_overlap_learning(args, runs_at_once=args.n_jobs),
+            preset_name=_preset_name(args),
         )
     except tuning.TuneError as error:
         raise CLIError(str(error)) from error

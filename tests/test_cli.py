@@ -120,6 +120,29 @@ def test_the_method_is_named_from_its_settings(settings, name):
     assert method_name(model_settings(settings)) == name
 
 
+def test_the_learning_curve_marks_the_final_greedy_evaluation_apart_from_evalcallbacks_last(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    from sb3_emix.evaluation import TeamEvaluation
+    from sb3_emix.plotting import plot_learning_curve
+
+    (tmp_path / "progress.csv").write_text("time/total_timesteps,rollout/ep_rew_mean\n1000,-150\n2000,-120\n")
+    results = np.array([[-130.0, -120.0, -110.0], [-100.0, -97.3, -94.6]])  # EvalCallback's last: -97.3
+    np.savez(tmp_path / "evaluations.npz", timesteps=np.array([1000, 2000]), results=results, successes=results < -100)
+    figures = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **kw: figures.append(fig))
+    final = TeamEvaluation(return_mean=-109.7, return_std=4.0, win_rate=0.25, n_episodes=20)
+    plot_learning_curve(tmp_path, -180.0, untrained_win_rate=0.0, final=final, final_step=2000)
+    returns, wins = figures[0].axes
+    legend = [t.get_text() for t in returns.get_legend().get_texts()]
+    assert "greedy evaluations during training (EvalCallback, mean, std of 3 episodes)" in legend
+    assert "final greedy evaluation (20 episodes): -109.7" in legend
+    assert [t.get_text() for t in returns.texts] == ["-109.7"]  # the value beside its marker
+    star = [line for line in returns.lines if line.get_marker() == "*"]
+    assert len(star) == 1 and list(star[0].get_xdata()) == [2000] and list(star[0].get_ydata()) == [-109.7]
+    assert "final greedy evaluation (20 episodes): 25.0%" in [t.get_text() for t in wins.get_legend().get_texts()]
+
+
 def test_a_qmix_run_is_titled_and_summarised_as_qmix(tmp_path, monkeypatch):
     titles = []
     plot = commands.plot_learning_curve
@@ -198,11 +221,12 @@ def test_an_sb3_emix_folder_in_the_working_directory_does_not_reach_the_learner_
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["overlap_learning"] is True
 
 
-def test_the_main_job_logs_10_to_20_tables():
-    # The default preset: 100,000 steps of 25-step episodes (4,000 episodes), 210 tables before.
+def test_the_main_job_logs_a_table_every_few_seconds_not_every_episode():
+    # The default preset: 100,000 steps of 25-step episodes (4,000 episodes) in about 5 minutes:
+    # 16 tables left a 3,000-step try without one; logging every 4 episodes (SB3's DQN) printed 1,000.
     args = build_parser().parse_args(["train"])
     episodes = PRESETS["simple_spread"]["timesteps"] // PRESETS["simple_spread"]["env_kwargs"]["max_cycles"]
-    assert 10 <= episodes // args.log_interval <= 20
+    assert 40 <= episodes // args.log_interval <= 100
 
 
 def test_help_shows_the_options_counted_in_episodes():
@@ -374,6 +398,10 @@ def test_train_resume_continues_the_run_from_its_model_and_buffer(tmp_path, caps
     assert resumed["untrained_return_mean"] == first["untrained_return_mean"]
     evaluations = np.load(run / "evaluations.npz")
     assert list(evaluations["timesteps"]) == sorted(evaluations["timesteps"]) and evaluations["timesteps"][-1] == 80
+    # Seconds of training at each evaluation (marl-eval's elapsed_time), going on across the resume.
+    assert len(evaluations["elapsed_s"]) == len(evaluations["timesteps"]) and np.all(
+        np.diff(evaluations["elapsed_s"]) > 0
+    )
     steps = [
         int(r["time/total_timesteps"])
         for r in csv.DictReader((run / "progress.csv").open())

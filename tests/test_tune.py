@@ -303,6 +303,8 @@ def test_the_best_preset_written_by_tune_trains_with_train_preset_file(tmp_path,
     space.write_text(json.dumps({"gamma": 0.9, "mixer_embed_dim": [8], "exploration_fraction": [0.5]}))
     out = tmp_path / "tune"
     assert main(["tune", *TINY, "--n-trials", "2", "--search-space", str(space), "--output", str(out)]) == 0
+    assert "2/2" in capsys.readouterr().err  # Optuna's progress bar of trials, as docs/tuning.md says
+    assert {json.loads(f.read_text())["preset"] for f in out.glob("trials/*/summary.json")} == {"climbing"}
     for name in ("trials.csv", "best_preset.json", "optimization_history.png", "param_importances.png"):
         assert (out / name).is_file(), name
     study = optuna.load_study(study_name="EMIX_climbing", storage=f"sqlite:///{(out / 'study.db').resolve()}")
@@ -362,6 +364,22 @@ def test_the_optimization_history_has_whole_trial_numbers_on_its_axis(tmp_path, 
     monkeypatch.setattr(Figure, "savefig", recording_savefig)
     optimize("climbing", n_trials=2, output=tmp_path, **TINY_KWARGS)
     assert ticks["optimization_history.png"] and all(float(t).is_integer() for t in ticks["optimization_history.png"])
+
+
+def test_intermediate_values_give_each_trial_a_distinct_colour_in_the_lines_and_the_legend():
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    from sb3_emix.tune.report import plot_intermediate_values
+
+    study = optuna.create_study(direction="maximize")
+    for value in (1.0, 2.0, 3.0):
+        study.add_trial(optuna.trial.create_trial(value=value, intermediate_values={100: value / 2, 200: value}))
+    ax = plot_intermediate_values(study)
+    lines = [to_hex(line.get_color()) for line in ax.lines]
+    # tab10's first three hues (blue, orange, green), not tab20's blue and pale blue for trials 0 and 1.
+    assert lines == [to_hex(c) for c in colormaps["tab10"].colors[:3]]
+    assert [to_hex(h.get_color()) for h in ax.get_legend().legend_handles] == lines
 
 
 def test_search_space_overrides_drop_fix_and_replace_entries():
@@ -586,6 +604,7 @@ def test_each_complete_trial_writes_a_run_summary_that_compare_reads(tmp_path):
     assert [f.name for f in folders] == [str(t.number) for t in complete] and complete
     summaries = [RunSummary.read(folder) for folder in folders]
     for summary, trial in zip(summaries, complete):
+        assert summary.preset == "climbing" and summary.task == "climbing"  # as sb3-emix train records it
         assert summary.trained_return_mean == pytest.approx(trial.value)
         assert summary.method == trial.user_attrs["method"]
         assert summary.settings["params"] == json.loads(json.dumps(trial.params))
