@@ -13,7 +13,8 @@ import sys
 import time
 import warnings
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -46,6 +47,7 @@ from sb3_emix.presets import (
 )
 from sb3_emix.record import RecordError, record
 from sb3_emix.run import (
+    SUMMARY_FILE,
     RunSummary,
     SaveRun,
     TimedEvalCallback,
@@ -262,15 +264,10 @@ def train(args: argparse.Namespace) -> int:
     except (ImportError, AttributeError, TypeError, ValueError) as error:
         raise CLIError(f"cannot train on {spec!r} with {env_kwargs}: {error}") from error
     model, eval_env = run.model, run.eval_env
-    old_progress, old_evaluations, earlier = None, None, None
+    earlier = _EarlierRun()
     if args.resume:
-        earlier = RunSummary.read(out_dir) if (out_dir / "summary.json").exists() else None
-        model = _resume(args, out_dir, run)
+        model, earlier = _resume(args, out_dir, run)
         model.tensorboard_log = tensorboard_log
-        old_progress = (out_dir / "progress.csv").read_text() if (out_dir / "progress.csv").exists() else None
-        if (out_dir / "evaluations.npz").exists():
-            old_evaluations = dict(np.load(out_dir / "evaluations.npz"))
-            (out_dir / "evaluations.npz").unlink()  # EvalCallback writes the new ones afresh
         print(f"Resumed {out_dir} at {model.num_timesteps:,} of {timesteps:,} steps")
     elif args.overwrite and is_run_folder(out_dir):
         clear_run_folder(out_dir)
@@ -279,50 +276,24 @@ def train(args: argparse.Namespace) -> int:
     tensorboard_folder = _tensorboard_folder(tensorboard_log, out_dir, args.resume)
     wandb_run = None
     if wandb is not None:
-        # Before the logger: sync_tensorboard follows the writers made after it. Named as the root,
-        # the folder's keys stay SB3's (train/loss, not <folder>/train/loss), read from the start.
-        wandb.tensorboard.unpatch()
-        wandb.tensorboard.patch(root_logdir=tensorboard_folder)
         config = jsonable({**settings, "method": method, "preset": _preset_name(args), "timesteps": timesteps})
-        wandb_run = wandb.init(
-            project=args.wandb_project, name=out_dir.name, dir=str(out_dir), config=config, sync_tensorboard=True
-        )
+        wandb_run = _start_wandb(wandb, args.wandb_project, out_dir, tensorboard_folder, config)
     logger = _train_logger(out_dir, tensorboard_folder)
     model.set_logger(logger)
 
     # Seeding the resets makes the untrained and trained evaluations play the same episodes.
-    if earlier is not None:
+    if earlier.summary is not None:
         untrained = TeamEvaluation(
-            earlier.untrained_return_mean, earlier.untrained_return_std, earlier.untrained_win_rate, args.eval_episodes
+            earlier.summary.untrained_return_mean,
+            earlier.summary.untrained_return_std,
+            earlier.summary.untrained_win_rate,
+            args.eval_episodes,
         )
     else:
         untrained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
     print(f"Untrained greedy {untrained.describe()}")
-    # eval_freq counts callback calls, one per step of all n_envs copies.
     eval_every = min(max(timesteps // 10, 1000), timesteps)
-    eval_callback = TimedEvalCallback(
-        eval_env,
-        n_eval_episodes=args.eval_episodes,
-        eval_freq=max(1, eval_every // run.train_env.num_envs),
-        log_path=str(out_dir),
-        deterministic=True,
-        verbose=0,
-        callback_after_eval=SaveRun(out_dir),
-    )
-    # A resumed run evaluates on the same grid of steps as before (EvalCallback counts its calls).
-    eval_callback.n_calls = model.num_timesteps // run.train_env.num_envs
-    remaining = max(0, timesteps - model.num_timesteps)
-    with warnings.catch_warnings():
-        # SB3's progress bar is tqdm.rich, which warns on every run that it is experimental.
-        warnings.filterwarnings("ignore", message="rich is experimental")
-        model.learn(
-            remaining,
-            callback=eval_callback if wandb is None else [eval_callback, _wandb_callback()],
-            log_interval=args.log_interval,
-            tb_log_name=out_dir.name,
-            progress_bar=True,
-            reset_num_timesteps=not args.resume,
-        )
+    _learn_with_evaluations(model, run, args, out_dir, timesteps, eval_every, with_wandb=wandb is not None)
     trained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
     if model._n_updates == 0:
         first = max(model.batch_size, model.learning_starts)
@@ -335,8 +306,8 @@ def train(args: argparse.Namespace) -> int:
     model.save(out_dir / "model.zip")
     model.save_replay_buffer(out_dir / "replay_buffer.pkl")
     logger.close()
-    merge_progress(old_progress, out_dir / "progress.csv")
-    merge_evaluations(old_evaluations, out_dir / "evaluations.npz")
+    merge_progress(earlier.progress, out_dir / "progress.csv")
+    merge_evaluations(earlier.evaluations, out_dir / "evaluations.npz")
     model.env.close()
     eval_env.close()
 
@@ -363,7 +334,7 @@ def train(args: argparse.Namespace) -> int:
         n_updates=model._n_updates,
         untrained_win_rate=untrained.win_rate,
         trained_win_rate=trained.win_rate,
-        wall_time_s=round(time.perf_counter() - start + (earlier and earlier.wall_time_s or 0), 2),
+        wall_time_s=round(time.perf_counter() - start + (earlier.summary and earlier.summary.wall_time_s or 0), 2),
         settings_source=settings_source,
         env_module=env_module(spec),
         overlap_learning=overlap,
@@ -398,8 +369,16 @@ def train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _resume(args: argparse.Namespace, out_dir: Path, run: Any) -> EMIX:
-    """The run folder's model on the run's training env, with its replay buffer."""
+class _EarlierRun(NamedTuple):
+    """What ``--resume`` keeps of the run it continues: its summary, progress and evaluations."""
+
+    summary: RunSummary | None = None
+    progress: str | None = None
+    evaluations: dict[str, np.ndarray] | None = None
+
+
+def _resume(args: argparse.Namespace, out_dir: Path, run: Any) -> tuple[EMIX, _EarlierRun]:
+    """The run folder's model on the run's training env, with its replay buffer, and its records."""
     try:
         model = EMIX.load(out_dir / "model.zip", env=run.train_env, device=args.device)
     except ValueError as error:
@@ -407,7 +386,51 @@ def _resume(args: argparse.Namespace, out_dir: Path, run: Any) -> EMIX:
     if not (out_dir / "replay_buffer.pkl").exists():
         raise CLIError(f"--resume: {out_dir} has no replay_buffer.pkl: the run cannot continue exactly")
     model.load_replay_buffer(out_dir / "replay_buffer.pkl")
-    return model
+    summary = RunSummary.read(out_dir) if (out_dir / SUMMARY_FILE).exists() else None
+    progress = (out_dir / "progress.csv").read_text() if (out_dir / "progress.csv").exists() else None
+    evaluations = None
+    if (out_dir / "evaluations.npz").exists():
+        evaluations = dict(np.load(out_dir / "evaluations.npz"))
+        (out_dir / "evaluations.npz").unlink()  # EvalCallback writes the new ones afresh
+    return model, _EarlierRun(summary, progress, evaluations)
+
+
+def _start_wandb(wandb: ModuleType, project: str, out_dir: Path, tensorboard_folder: str, config: dict) -> Any:
+    """A W&B run in the run folder that syncs the TensorBoard events of ``tensorboard_folder``."""
+    # Before the logger: sync_tensorboard follows the writers made after it. Named as the root,
+    # the folder's keys stay SB3's (train/loss, not <folder>/train/loss), read from the start.
+    wandb.tensorboard.unpatch()
+    wandb.tensorboard.patch(root_logdir=tensorboard_folder)
+    return wandb.init(project=project, name=out_dir.name, dir=str(out_dir), config=config, sync_tensorboard=True)
+
+
+def _learn_with_evaluations(
+    model: EMIX, run: Any, args: argparse.Namespace, out_dir: Path, timesteps: int, eval_every: int, with_wandb: bool
+) -> None:
+    """``learn`` up to ``timesteps``, evaluating every ``eval_every`` steps and saving the run then."""
+    # eval_freq counts callback calls, one per step of all n_envs copies.
+    eval_callback = TimedEvalCallback(
+        run.eval_env,
+        n_eval_episodes=args.eval_episodes,
+        eval_freq=max(1, eval_every // run.train_env.num_envs),
+        log_path=str(out_dir),
+        deterministic=True,
+        verbose=0,
+        callback_after_eval=SaveRun(out_dir),
+    )
+    # A resumed run evaluates on the same grid of steps as before (EvalCallback counts its calls).
+    eval_callback.n_calls = model.num_timesteps // run.train_env.num_envs
+    with warnings.catch_warnings():
+        # SB3's progress bar is tqdm.rich, which warns on every run that it is experimental.
+        warnings.filterwarnings("ignore", message="rich is experimental")
+        model.learn(
+            max(0, timesteps - model.num_timesteps),
+            callback=[eval_callback, _wandb_callback()] if with_wandb else eval_callback,
+            log_interval=args.log_interval,
+            tb_log_name=out_dir.name,
+            progress_bar=True,
+            reset_num_timesteps=not args.resume,
+        )
 
 
 def _recording_env(spec: str, env_kwargs: dict[str, Any]) -> Any:
