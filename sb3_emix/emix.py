@@ -39,8 +39,7 @@ SelfEMIX = TypeVar("SelfEMIX", bound="EMIX")
 Method = TypeVar("Method", bound=Callable[..., Any])
 
 
-# Team episodes between log dumps: with 25-step episodes a table every 1,250 steps, so a 3,000-step
-# try prints two and 100k steps 80 (SB3's DQN default of 4 printed 1,000; 250 printed none in 3,000).
+# Team episodes between log dumps: a short try prints a table (SB3's DQN uses 4; too many here).
 DEFAULT_LOG_INTERVAL = 50
 
 
