@@ -162,8 +162,10 @@ def test_emix_learns_simple_spread_in_20k_steps(seed):
 # mpe2's other cooperative presets, EMIX's defaults: (budget, the least gain in greedy team return
 # over the untrained policy on 20 fixed episodes). Measured in the docstring below.
 MPE2_PRESET_CHECKS = {
-    "simple_speaker_listener": (15_000, 20.0),
     "simple_reference": (25_000, 4.0),
+    "simple_speaker_listener": (15_000, 20.0),
+    "simple_formation": (30_000, 5.0),
+    "simple_line": (30_000, 5.0),
 }
 
 
@@ -183,8 +185,11 @@ def test_mpe2_cooperative_presets_learn_within_a_short_budget(name):
     """
     Each preset, trained for its budget on seed 0, beats its untrained policy by the margin.
 
-    Measured (greedy team return on these 20 episodes, untrained -> trained; seeds 0 / 1):
-    simple_speaker_listener at 15k ...; simple_reference at 25k ....
+    Measured (greedy team return on these 20 episodes, untrained -> trained, seed 0 / seed 1):
+    simple_reference at 25k -31.6 -> -21.3 / -27.5 -> -20.3; simple_speaker_listener at 15k
+    -87.1 -> -25.2 / -36.8 -> -29.6 (seed 1's untrained speaker happens to be good);
+    simple_formation at 30k -35.0 -> -18.4 / -18.3 -> -13.1; simple_line at 30k -33.7 -> -17.9 /
+    -30.4 -> -18.7. simple_formation and simple_line barely move before 20k steps.
     """
     budget, margin = MPE2_PRESET_CHECKS[name]
     untrained, trained = _preset_returns(name, budget, seed=0)
