@@ -183,7 +183,9 @@ def _import_wandb() -> Any:
     try:
         import wandb
     except ImportError as error:
-        raise CLIError("--wandb-project needs Weights & Biases: pip install sb3_emix[wandb]") from error
+        raise CLIError(
+            '--wandb-project needs Weights & Biases: pip install -e ".[wandb]" in a clone, or pip install wandb'
+        ) from error
     return wandb
 
 

@@ -453,7 +453,7 @@ def test_wandb_project_without_wandb_installed_is_refused_in_one_line(tmp_path, 
     monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb raises ImportError
     assert _quick_train(tmp_path, "--output", str(tmp_path / "run"), "--wandb-project", "p") == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "pip install sb3_emix[wandb]" in err
+    assert err.count("\n") == 1 and 'pip install -e ".[wandb]"' in err
     assert not (tmp_path / "run").exists()
 
 

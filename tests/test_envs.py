@@ -187,7 +187,7 @@ def test_docs_install_the_extras_from_the_repository():
     repo = Path(__file__).resolve().parents[1]
     for path in [repo / "README.md", *sorted((repo / "docs").glob("*.md")), *sorted((repo / "sb3_emix").rglob("*.py"))]:
         # No registry has sb3-emix yet, so 'pip install "sb3-emix[envs]"' fails for every reader.
-        assert not re.search(r"pip install [\"']?sb3-emix", path.read_text()), path
+        assert not re.search(r"pip install [\"']?sb3[-_]emix", path.read_text()), path
 
 
 @pytest.mark.parametrize("task", ["simple_spread", "simple_tag", "simple_formation", "simple_line"])
