@@ -201,7 +201,7 @@ def test_the_cli_trains_evaluates_and_records_smax_with_win_rates_and_overlapped
     assert main(["evaluate", str(run / "model.zip"), *env_args, "--episodes", "4"]) == 0
     assert re.search(r"win rate \d+\.\d% \(4 episodes\)$", capfd.readouterr().out.strip())
     assert main(["record", str(run / "model.zip"), *env_args, "--output", str(tmp_path / "videos")]) == 0
-    assert list((tmp_path / "videos").glob("model_episode0_return*.gif"))
+    assert list((tmp_path / "videos").glob("run_episode0_return*.gif"))
 
 
 def test_evaluate_team_counts_the_wins_of_the_episodes_it_evaluates(env):
