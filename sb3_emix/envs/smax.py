@@ -182,15 +182,46 @@ class SMAXVecEnv(VecEnv):
                 ~enemies_left & allies_left,
             )
 
-        self._reset = jax.jit(jax.vmap(reset_one))
-        self._step = jax.jit(jax.vmap(step_one))
+        def copy_keys(key: Any) -> tuple:
+            # The env's next key and one key per copy. Split inside the jitted call: the same
+            # numbers as splitting outside, without two more dispatches per step.
+            key, sub = jax.random.split(key)
+            return key, jax.random.split(sub, n_envs)
+
+        def packed(*parts: Any) -> Any:
+            # Every output in one float32 array [n_envs, width] (exact for SMAX's float32
+            # observations and rewards and its 0/1 flags): one transfer to numpy per call, where
+            # one per output cost more than the step of 16 copies itself.
+            return jnp.concatenate([x.reshape(n_envs, -1).astype(jnp.float32) for x in parts], axis=1)
+
+        def reset_all(key: Any) -> tuple:
+            key, keys = copy_keys(key)
+            states, view = jax.vmap(reset_one)(keys)
+            return key, states, packed(*view)
+
+        def step_all(key: Any, states: Any, actions: Any) -> tuple:
+            key, keys = copy_keys(key)
+            states, view, terminal_view, *flags = jax.vmap(step_one)(keys, states, actions)
+            # flags: reward, done, battle over, won
+            return key, states, packed(*view, *terminal_view, *flags)
+
+        self._reset = jax.jit(reset_all)
+        self._step = jax.jit(step_all)
         self._key = jax.random.PRNGKey(np.random.SeedSequence().generate_state(1)[0])
         self._states: Any = None
         self._actions: np.ndarray | None = None
         # The sizes, from the shapes reset gives (traced, not compiled).
-        _, (obs, state, avail, _) = jax.eval_shape(self._reset, jax.random.split(self._key, n_envs))
+        obs, state, avail, alive = jax.eval_shape(lambda key: jax.vmap(reset_one)(copy_keys(key)[1])[1], self._key)
         obs_dim, state_dim, n_actions = obs.shape[-1], state.shape[-1], avail.shape[-1]
         self.obs_dim = obs_dim
+        # Where each observation part lies in a packed view, in team_view's order.
+        self._view_fields = [
+            ("obs", obs.shape[1:], np.float32),
+            ("state", state.shape[1:], np.float32),
+            ("action_mask", avail.shape[1:], np.int8),
+            ("alive", alive.shape[1:], np.int8),
+        ]
+        self._view_width = sum(int(np.prod(shape)) for _, shape, _ in self._view_fields)
         observation_space = spaces.Dict(
             {
                 "obs": spaces.Box(-np.inf, np.inf, (self.n_agents, obs_dim), np.float32),
@@ -215,30 +246,25 @@ class SMAXVecEnv(VecEnv):
         types = np.full(n_units, 1.0 / (n_types - 1), np.float32)
         return np.concatenate([np.tile(per_unit, n_units), np.ones(n_units, np.float32), types])
 
-    def _keys(self) -> Any:
-        """One key per copy, from the env's key (which moves on)."""
-        self._key, sub = self._jax.random.split(self._key)
-        return self._jax.random.split(sub, self.num_envs)
-
-    @staticmethod
-    def _team_obs(view: tuple) -> dict[str, np.ndarray]:
-        obs, state, avail, alive = (np.asarray(x) for x in view)
-        return {
-            "obs": obs.astype(np.float32),
-            "state": state.astype(np.float32),
-            "action_mask": avail.astype(np.int8),
-            "alive": alive.astype(np.int8),
-        }
+    def _team_obs(self, flat: np.ndarray) -> dict[str, np.ndarray]:
+        """The observation dict from a packed view [n_envs, width] (copies: SB3 writes into them)."""
+        obs, start = {}, 0
+        for name, shape, dtype in self._view_fields:
+            size = int(np.prod(shape))
+            obs[name] = flat[:, start : start + size].reshape(self.num_envs, *shape).astype(dtype)
+            start += size
+        return obs
 
     def reset(self) -> dict[str, np.ndarray]:
         """Reset every copy, from the key of the last :meth:`seed` call if any."""
         if self._seeds[0] is not None:
             self._key = self._jax.random.PRNGKey(self._seeds[0])
         self._reset_seeds()
-        self._states, view = self._reset(self._keys())
-        self._mask = np.asarray(view[2]).astype(bool)
+        self._key, self._states, flat = self._reset(self._key)
+        obs = self._team_obs(np.asarray(flat))
+        self._mask = obs["action_mask"].astype(bool)
         self.reset_infos = [{} for _ in range(self.num_envs)]
-        return self._team_obs(view)
+        return obs
 
     def step_async(self, actions: np.ndarray) -> None:
         """
@@ -260,16 +286,17 @@ class SMAXVecEnv(VecEnv):
 
     def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[TeamInfo]]:
         """Step every copy; finished copies are reset and their last observation kept in ``infos``."""
-        self._states, view, terminal_view, rewards, dones, battle_over, won = self._step(
-            self._keys(), self._states, self._jnp.asarray(self._actions)
-        )
-        obs = self._team_obs(view)
+        # numpy actions straight into the jitted call: a jnp.asarray first is one more dispatch.
+        self._key, self._states, flat = self._step(self._key, self._states, self._actions)
+        flat, width = np.asarray(flat), self._view_width
+        obs = self._team_obs(flat[:, :width])
         self._mask = obs["action_mask"].astype(bool)
-        # Copies: SB3 and the policy write into what a step returns, and a JAX array's view is read-only.
-        dones, battle_over, won = np.array(dones), np.array(battle_over), np.array(won)
+        rewards, dones, battle_over, won = flat[:, 2 * width :].T
+        # New arrays (SB3 and the policy write into what a step returns; a JAX array's view is read-only).
+        dones, battle_over, won = dones > 0, battle_over > 0, won > 0
         infos: list[TeamInfo] = [{} for _ in range(self.num_envs)]
         if dones.any():
-            terminal = self._team_obs(terminal_view)
+            terminal = self._team_obs(flat[:, width : 2 * width])
             for i in np.flatnonzero(dones):
                 last = {key: value[i] for key, value in terminal.items()}
                 if battle_over[i]:
@@ -285,7 +312,7 @@ class SMAXVecEnv(VecEnv):
                         "is_success": bool(won[i]),
                     }
                 )
-        return obs, np.asarray(rewards, dtype=np.float32) * self.reward_scale, dones, infos
+        return obs, rewards * self.reward_scale, dones, infos
 
     def close(self) -> None:
         """Nothing to release: the copies live in this process."""
