@@ -10,15 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
 from sb3_emix.buffers import EpisodeAccumulator
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def load_throughput():
-    """benchmarks/throughput.py as a module (it is a script, not part of the package)."""
-    spec = importlib.util.spec_from_file_location("throughput", REPO / "benchmarks" / "throughput.py")
+def load_script(name: str = "throughput"):
+    """benchmarks/<name>.py as a module (it is a script, not part of the package)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -27,7 +28,7 @@ def load_throughput():
 @pytest.fixture
 def throughput(monkeypatch):
     """benchmarks/throughput.py as a module, with every measurement replaced by a constant."""
-    module = load_throughput()
+    module = load_script()
     for name in ["env_only", "acting_only", "training"]:
         monkeypatch.setattr(module, name, lambda *args, **kwargs: 1000.0)
     monkeypatch.setattr(module, "learner_times", lambda task, methods, repeats: {m: [1.0] * repeats for m in methods})
@@ -75,7 +76,7 @@ def test_throughput_smax_writes_a_row_per_copy_count_with_both_cadences(throughp
 
 
 def test_breakdown_parts_are_non_negative_and_add_up_to_at_most_the_wall_time():
-    throughput = load_throughput()
+    throughput = load_script()
     originals = [th.Tensor.backward, EpisodeAccumulator.add, th.nn.utils.clip_grad_norm_]
     # Tiny: 2-episode batches, 2 timed episodes of simple_spread (25 steps each), QMIX's settings.
     result = throughput.breakdown("simple_spread", throughput.METHODS["QMIX"], episodes=2, repeats=1, batch_size=2)
@@ -91,7 +92,7 @@ def test_breakdown_parts_are_non_negative_and_add_up_to_at_most_the_wall_time():
 
 
 def test_part_timer_takes_nested_calls_off_their_caller_and_restores_what_it_wrapped():
-    throughput = load_throughput()
+    throughput = load_script()
 
     class Work:
         def inner(self):
@@ -172,10 +173,26 @@ def test_the_learning_report_writes_its_rows_as_marl_eval_json_with_one_mean_per
 
 
 def test_paired_ratio_is_the_median_of_the_per_round_ratios():
-    module = load_throughput()
+    module = load_script()
     ratio = module.paired_ratio([2.0, 3.0, 8.0], [1.0, 1.0, 2.0])
     assert ratio["median"] == 3.0 and ratio["rounds"] == 3
     assert 2.0 <= ratio["ci95"][0] <= 3.0 <= ratio["ci95"][1] <= 4.0
+
+
+def test_learner_variants_times_each_variant_in_turns_and_counts_a_runs_gradient_steps():
+    module = load_script("learner_variants")
+    calls = []
+    runs = {name: (lambda name=name: calls.append(name)) for name in ("a", "b")}
+    assert set(module.times_in_turns(runs, 3)) == {"a", "b"}
+    assert calls == ["a", "b"] * 5  # two warm-up rounds, then three timed ones, one of each per round
+    # simple_spread: 100k steps of 25-step episodes, one gradient step per episode; the buffer's
+    # room to grow into (zero lengths) must not count.
+    model, _ = module.fixed_batch_model("simple_spread", {})
+    assert len(model.replay_buffer.lengths) > model.replay_buffer.size()
+    assert module.gradient_steps_per_run(model, "simple_spread") == 4000
+    model.train_freq, model.gradient_steps = TrainFreq(128, TrainFrequencyUnit.STEP), 8
+    model.n_envs = 16
+    assert module.gradient_steps_per_run(model, "simple_spread") == 100_000 / (128 * 16) * 8
 
 
 def test_a_learning_run_killed_after_a_checkpoint_resumes_to_the_same_curve(tmp_path, monkeypatch):
