@@ -577,24 +577,60 @@ def all_rows(out_dir: Path) -> list[dict[str, Any]]:
     raise FileNotFoundError(f"{out_dir} has no runs/<task>/*.csv and no learning.csv")
 
 
+def split_runs(rows: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
+    """
+    Write each run's rows as its own complete CSV under ``out_dir/runs/``, where
+    ``benchmarks/learning.py --resume`` finds complete runs and skips them: a grid whose per-run
+    CSVs were lost (a new machine) continues from its committed ``learning.csv``.
+
+    :param rows: rows of :func:`all_rows` (each run's rows in order)
+    :param out_dir: the grid's output folder
+    :return: the CSVs written
+    """
+    runs: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
+    for row in rows:
+        runs.setdefault((row["task"], row["method"], row["seed"]), []).append(row)
+    paths = []
+    for (task, method, seed), run_rows in runs.items():
+        path = run_csv_path(out_dir, task, method, seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_combined_csv(run_rows, path)
+        paths.append(path)
+    return paths
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """
-    Write a benchmark folder's rows as marl-eval's JSON.
+    Write a benchmark folder's rows as marl-eval's JSON, or as per-run CSVs in a grid's folder.
 
     :param argv: command-line arguments without the program name (default ``sys.argv[1:]``)
     :return: exit status: 0, or 2 for a folder without rows
     """
-    parser = argparse.ArgumentParser(description="The learning benchmark's rows as marl-eval's JSON.")
+    parser = argparse.ArgumentParser(
+        description="The learning benchmark's rows as marl-eval's JSON, or as a grid's per-run CSVs."
+    )
     parser.add_argument("out", help="the benchmark's output folder (with runs/ or learning.csv)")
-    parser.add_argument("--marl-eval", metavar="FILE", required=True, help="the JSON file to write")
+    parser.add_argument("--marl-eval", metavar="FILE", help="the marl-eval JSON file to write")
+    parser.add_argument(
+        "--split-runs",
+        metavar="DIR",
+        help="write each run as DIR/runs/<task>/<method>_seed<seed>.csv, the complete runs that "
+        "benchmarks/learning.py --out DIR --resume skips",
+    )
     args = parser.parse_args(argv)
+    if not (args.marl_eval or args.split_runs):
+        parser.error("say what to write: --marl-eval FILE and/or --split-runs DIR")
     try:
         rows = all_rows(Path(args.out))
     except FileNotFoundError as error:
         parser.error(str(error))
-    runs = marl_eval_runs(rows)
-    path = write_marl_eval(runs, args.marl_eval)
-    print(f"marl-eval JSON: {path} ({len(runs)} runs; {MARL_EVAL_VALUES})")
+    if args.marl_eval:
+        runs = marl_eval_runs(rows)
+        path = write_marl_eval(runs, args.marl_eval)
+        print(f"marl-eval JSON: {path} ({len(runs)} runs; {MARL_EVAL_VALUES})")
+    if args.split_runs:
+        paths = split_runs(rows, Path(args.split_runs))
+        print(f"{len(paths)} complete runs written under {Path(args.split_runs) / 'runs'}")
     return 0
 
 

@@ -172,6 +172,35 @@ def test_the_learning_report_writes_its_rows_as_marl_eval_json_with_one_mean_per
     assert climbing["step_0"] == {"step_count": 50_000, "elapsed_time": 30.0, "return": [7.5]}  # no wins: no win_rate
 
 
+def test_a_grids_committed_rows_split_into_the_complete_runs_that_resume_skips(tmp_path, capsys):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_report
+    import learning_runs
+
+    rows = []
+    for method, seed in (("QMIX", 0), ("EMIX", 3)):
+        for step in (0, 50, 100):
+            row = dict(task="smax-3m", method=method, seed=seed, timesteps=step, eval_return_mean=0.5 + step)
+            row.update(eval_return_std=1.0, eval_win_rate=step / 200, energy_ratio=float("nan"))
+            rows.append({**row, "surprise_to_reward": float("nan"), "wall_time_s": 2.0 * step})
+    committed = tmp_path / "committed"
+    committed.mkdir()
+    learning_report.write_combined_csv(rows, committed / "learning.csv")
+    grid = tmp_path / "grid"
+    assert learning_report.main([str(committed), "--split-runs", str(grid)]) == 0
+    assert "2 complete runs" in capsys.readouterr().out
+    for method, seed in (("QMIX", 0), ("EMIX", 3)):
+        spec = learning_runs.RunSpec("smax-3m", method, seed, 100, 50, 8, str(grid))
+        assert learning_runs.is_complete(spec)
+        run_rows = [r for r in rows if r["method"] == method]
+        np.testing.assert_equal(learning_runs.read_run_csv(spec.csv_path), run_rows)
+    # a budget the committed runs do not reach is not complete: resume runs it
+    assert not learning_runs.is_complete(learning_runs.RunSpec("smax-3m", "QMIX", 0, 200, 50, 8, str(grid)))
+    with pytest.raises(SystemExit):
+        learning_report.main([str(committed)])  # nothing asked for
+    assert "--split-runs" in capsys.readouterr().err
+
+
 def test_paired_ratio_is_the_median_of_the_per_round_ratios():
     module = load_script()
     ratio = module.paired_ratio([2.0, 3.0, 8.0], [1.0, 1.0, 2.0])
