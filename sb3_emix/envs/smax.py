@@ -190,8 +190,7 @@ class SMAXVecEnv(VecEnv):
 
         def packed(*parts: Any) -> Any:
             # Every output in one float32 array [n_envs, width] (exact for SMAX's float32
-            # observations and rewards and its 0/1 flags): one transfer to numpy per call, where
-            # one per output cost more than the step of 16 copies itself.
+            # observations and rewards and its 0/1 flags): one transfer to numpy a step, not twelve.
             return jnp.concatenate([x.reshape(n_envs, -1).astype(jnp.float32) for x in parts], axis=1)
 
         def reset_all(key: Any) -> tuple:
