@@ -114,6 +114,13 @@ def test_part_timer_takes_nested_calls_off_their_caller_and_restores_what_it_wra
     assert "inner" not in vars(work) and Work.outer.__name__ == "outer" and not hasattr(Work.outer, "__wrapped__")
 
 
+def learning_row(task: str, method: str, seed: int, step: int, ret: float, win: float, wall: float) -> dict:
+    """One evaluation row of a learning run, as learning.csv holds it (no surprise diagnostics)."""
+    row = dict(task=task, method=method, seed=seed, timesteps=step, eval_return_mean=ret, eval_return_std=1.0)
+    nan = float("nan")
+    return {**row, "eval_win_rate": win, "energy_ratio": nan, "surprise_to_reward": nan, "wall_time_s": wall}
+
+
 def test_the_learning_report_pairs_runs_by_seed():
     sys.path.insert(0, str(REPO / "benchmarks"))
     import learning_report
@@ -138,7 +145,6 @@ def test_the_learning_report_writes_its_rows_as_marl_eval_json_with_one_mean_per
     sys.path.insert(0, str(REPO / "benchmarks"))
     import learning_report
 
-    nan = float("nan")
     rows = []
     for method, seed in (("QMIX", 0), ("EMIX", 2)):
         # Out of order: the export sorts a run's evaluations by step.
@@ -147,12 +153,8 @@ def test_the_learning_report_writes_its_rows_as_marl_eval_json_with_one_mean_per
             (0, 1.5, 0.0, 2.0),
             (100_000, 15.0 - seed, 0.5, 61.0),
         ):
-            row = dict(task="smax-3m", method=method, seed=seed, timesteps=step, eval_return_mean=ret)
-            row.update(
-                eval_return_std=1.0, eval_win_rate=win, energy_ratio=nan, surprise_to_reward=nan, wall_time_s=wall
-            )
-            rows.append(row)
-    rows.append({**rows[0], "task": "climbing", "eval_win_rate": nan})
+            rows.append(learning_row("smax-3m", method, seed, step, ret, win, wall))
+    rows.append({**rows[0], "task": "climbing", "eval_win_rate": float("nan")})
     bench = tmp_path / "bench"
     bench.mkdir()
     learning_report.write_combined_csv(rows, bench / "learning.csv")
@@ -177,12 +179,11 @@ def test_a_grids_committed_rows_split_into_the_complete_runs_that_resume_skips(t
     import learning_report
     import learning_runs
 
-    rows = []
-    for method, seed in (("QMIX", 0), ("EMIX", 3)):
-        for step in (0, 50, 100):
-            row = dict(task="smax-3m", method=method, seed=seed, timesteps=step, eval_return_mean=0.5 + step)
-            row.update(eval_return_std=1.0, eval_win_rate=step / 200, energy_ratio=float("nan"))
-            rows.append({**row, "surprise_to_reward": float("nan"), "wall_time_s": 2.0 * step})
+    rows = [
+        learning_row("smax-3m", method, seed, step, 0.5 + step, step / 200, 2.0 * step)
+        for method, seed in (("QMIX", 0), ("EMIX", 3))
+        for step in (0, 50, 100)
+    ]
     committed = tmp_path / "committed"
     committed.mkdir()
     learning_report.write_combined_csv(rows, committed / "learning.csv")
