@@ -116,8 +116,18 @@ def prescreen(out: Path) -> None:
     print(f"\nHarder map: {picked or 'open'}\n")
 
 
-def compare_map(rows: Sequence[dict], task: str, methods: Sequence[str], pairs: Sequence[tuple[str, str]]) -> None:
-    """Print one map's cells, paired differences with verdicts and rliable's estimates."""
+def compare_map(
+    rows: Sequence[dict], task: str, methods: Sequence[str], pairs: Sequence[tuple[str, str]], baseline: str
+) -> None:
+    """
+    Print one map's cells, paired differences with verdicts and rliable's estimates.
+
+    :param rows: rows of :func:`collect_rows`
+    :param task: the map's preset
+    :param methods: the methods whose cells are printed
+    :param pairs: the ``(first, second)`` differences to judge
+    :param baseline: the method rliable's probability of improvement is taken over
+    """
     scores = run_scores(rows)
     print(f"## {task}\n")
     print("| method | " + " | ".join(f"seed {s}" for s in SEEDS) + " | final: mean [95% CI] | AUC: mean [95% CI] |")
@@ -149,28 +159,34 @@ def compare_map(rows: Sequence[dict], task: str, methods: Sequence[str], pairs: 
             f"{interval(auc)} | {said} |"
         )
     complete = {m: v for m, v in finals.items() if len(v) >= 2}
-    if "QMIX" in complete and len(complete) > 1:
+    if baseline in complete and len(complete) > 1:
         from sb3_emix.compare import compare, comparison_table
 
-        print("\nrliable over the final win rates (IQM, probability of improvement over QMIX):\n")
-        print(comparison_table(compare(complete, "QMIX", task=task)))
+        print(f"\nrliable over the final win rates (IQM, probability of improvement over {baseline}):\n")
+        print(comparison_table(compare(complete, baseline, task=task)))
     print()
 
 
-def main() -> int:
-    """Print the pre-screen, the comparison per map and the beta ablation."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """
+    Print the pre-screen, the comparison per map and the beta ablation.
+
+    :param argv: the command line's arguments (default: ``sys.argv[1:]``)
+    :return: the exit status
+    """
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="benchmarks/results/smax", help="the comparison's output folder")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     out = Path(args.out)
     prescreen(out)
     rows = collect_rows(out, list(MAPS), [*METHODS, *BETAS], list(SEEDS))
     for task in MAPS:
         if any(r["task"] == task for r in rows):
-            compare_map(rows, task, METHODS, PAIRS)
+            compare_map(rows, task, METHODS, PAIRS, "QMIX")
             if any(r["task"] == task and r["method"] in BETAS for r in rows):
                 print(f"### beta ablation on {task}\n")
-                compare_map(rows, task, ("TwinQMIX", *BETAS, "EMIX"), [(b, "TwinQMIX") for b in (*BETAS, "EMIX")])
+                pairs = [(beta, "TwinQMIX") for beta in (*BETAS, "EMIX")]
+                compare_map(rows, task, ("TwinQMIX", *BETAS, "EMIX"), pairs, "TwinQMIX")
     return 0
 
 

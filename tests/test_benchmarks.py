@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -267,3 +269,48 @@ def test_a_checkpoint_interval_that_splits_an_evaluation_interval_is_refused():
 
     with pytest.raises(ValueError, match=r"checkpoint_every \(150\) must be a multiple of eval_every \(100\)"):
         learning_runs.RunSpec("climbing", "EMIX", 0, 600, 100, 3, "out", checkpoint_every=150)
+
+
+def test_the_smax_rule_judges_paired_win_rates_by_the_plans_intervals(tmp_path, capsys, monkeypatch):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_report
+
+    import sb3_emix.compare
+
+    smax_rule = load_script("smax_rule")
+    # rliable's intervals are not checked here: few resamples keep the test short.
+    monkeypatch.setattr(sb3_emix.compare, "compare", functools.partial(sb3_emix.compare.compare, reps=200))
+    # Final win rates (%) per seed; each run is evaluated at 0, 500k and 1M steps with win rates
+    # 0, final / 2 and final, so its area under the curve is final / 2 (trapezoids 0.5 * final / 4
+    # and 0.5 * 3 * final / 4).
+    qmix = np.array([50.0, 60.0, 70.0, 80.0, 90.0])
+    finals = {
+        ("smax-3m", "QMIX"): qmix,
+        ("smax-3m", "EMIX"): qmix + [10, 12, 8, 11, 9],  # every pair ahead: better
+        ("smax-3m", "TwinQMIX"): qmix + [5, -5, 3, -3, 0],  # straddles 0: no difference
+        ("smax-3m", "EMIX-beta0.1"): qmix + [5, -5, 3, -3, 0] - [20, 22, 18, 21, 19],  # worse than TwinQMIX
+        ("smax-3m", "EMIX-beta0.001"): qmix[:4],  # seed 4 missing: open
+        **{("smax-10m_vs_11m", m): np.array([1.0, 2.0, 3.0, 4.0, 0.0]) for m in ("QMIX", "EMIX", "TwinQMIX")},
+    }
+    rows = [
+        learning_row(task, method, seed, step, 1.0, final / 100 * step / 1_000_000, 1.0)
+        for (task, method), values in finals.items()
+        for seed, final in enumerate(values)
+        for step in (0, 500_000, 1_000_000)
+    ]
+    rows.append(learning_row("smax-3s_vs_5z", "QMIX", 100, 1_000_000, 1.0, 0.0, 1.0))
+    learning_report.write_combined_csv(rows, tmp_path / "learning.csv")
+    assert smax_rule.main(["--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| QMIX | 50.0 (25.0) | 60.0 (30.0) | 70.0 (35.0) | 80.0 (40.0) | 90.0 (45.0) | 70.0 [" in out
+    assert "| EMIX - QMIX | 5 | +10.0 [+8.0, +12.0] |" in out  # t(4) = 2.776, sd 1.58: +-1.96 (below: sd 4.12, +-5.12)
+    assert "| EMIX better than QMIX |" in out
+    assert "| TwinQMIX - QMIX | 5 | +0.0 [-5.1, +5.1] |" in out and "no difference detected |" in out
+    assert "EMIX-beta0.1 worse than TwinQMIX |" in out
+    assert "| EMIX-beta0.001 - TwinQMIX | 4 |" in out and "open (cells missing) |" in out
+    ablation = out.split("### beta ablation")[1]
+    assert "probability of improvement over TwinQMIX" in ablation  # the ablation's baseline
+    assert re.search(r"^\| TwinQMIX \| 5 \| .* \| \(baseline\) \|$", ablation, re.MULTILINE)
+    assert "the map is unlearned\n" in out and "unlearned: described only (no difference detected)" in out
+    # The pre-screen: 3s_vs_5z ran a single evaluation at 1M and won nothing; the rest did not run.
+    assert "| smax-3s_vs_5z | 0.0% | 0.0% | no |" in out and "Harder map: open" in out
