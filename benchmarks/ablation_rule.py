@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -49,11 +50,16 @@ def interval(values: np.ndarray) -> str:
     return f"{mean:+.2f} [{mean - half:+.2f}, {mean + half:+.2f}]"
 
 
-def main() -> int:
-    """Print the cells, the paired table and the verdict."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """
+    Print the cells, the paired table and the verdict.
+
+    :param argv: the command line's arguments (default: ``sys.argv[1:]``)
+    :return: the exit status
+    """
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="benchmarks/results/ablations", help="the grid's output folder")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     methods = [BASELINE, *BETAS, REFERENCE]
     rows = collect_rows(Path(args.out), [TASK], methods, list(SEEDS))
     finals = {(r["method"], r["seed"]): r["eval_return_mean"] for r in final_rows(rows)}

@@ -314,3 +314,41 @@ def test_the_smax_rule_judges_paired_win_rates_by_the_plans_intervals(tmp_path, 
     assert "the map is unlearned\n" in out and "unlearned: described only (no difference detected)" in out
     # The pre-screen: 3s_vs_5z ran a single evaluation at 1M and won nothing; the rest did not run.
     assert "| smax-3s_vs_5z | 0.0% | 0.0% | no |" in out and "Harder map: open" in out
+
+
+@pytest.mark.parametrize("default_offset, reading", [(-20.0, "becomes `frozen`"), (-3.0, "stays `scaled`")])
+def test_the_ablation_rule_finds_a_helpful_beta_and_a_default_worse_beyond_delta(
+    tmp_path, capsys, default_offset, reading
+):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_report
+
+    ablation_rule = load_script("ablation_rule")
+
+    # TwinQMIX gains 200 over the untrained -300, so delta is 10. Differences from TwinQMIX per seed:
+    twin = -104.5 + np.arange(10)  # mean -100
+    wobble = np.array([1.0, -1.0] * 5)
+    offsets = {
+        "TwinQMIX": 0.0,
+        "EMIX-beta0.001": 3 * wobble,  # straddles 0: not helpful
+        # the default: worse beyond delta only where its mean is below -delta too, not just its interval below 0
+        "EMIX-beta0.01": default_offset + wobble,
+        "EMIX-beta0.1": 5 + wobble,  # above 0 with its interval: helpful
+        "QMIX": 2 + wobble,  # the reference: described, never judged
+    }
+    rows = [
+        learning_row("simple_spread", method, seed, step, ret, float("nan"), 1.0)
+        for method, offset in offsets.items()
+        for seed, final in enumerate(twin + offset)
+        for step, ret in ((0, -300.0), (80_000, final), (90_000, final), (100_000, final))
+    ]
+    learning_report.write_combined_csv(rows, tmp_path / "learning.csv")
+    assert ablation_rule.main(["--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "delta = 5% of TwinQMIX's gain over the untrained policy = 10.00" in out
+    assert "| EMIX-beta0.1 | 10 | +5.00 [+4.25, +5.75] |" in out  # t(9) = 2.262, sd 1.054: +-0.754
+    low, high = default_offset - 0.75, default_offset + 0.75
+    assert f"| EMIX-beta0.01 | 10 | {default_offset:+.2f} [{low:+.2f}, {high:+.2f}] |" in out
+    assert ("worse beyond delta |" in out) == (default_offset < -10)
+    assert "| QMIX | 10 | +2.00 [+1.25, +2.75] |" in out and "described only |" in out
+    assert "Helpful at: EMIX-beta0.1." in out and f"The default reading {reading}" in out
