@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -52,11 +53,16 @@ def delta(rows: list[dict], task: str) -> float:
     return 0.05 * gain if gain > 0 else float("nan")
 
 
-def main() -> int:
-    """Print the rule's table and verdict."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """
+    Print the rule's table and verdict.
+
+    :param argv: the command line's arguments (default: ``sys.argv[1:]``)
+    :return: the exit status
+    """
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="benchmarks/results/surprise16", help="the grid's output folder")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rows = collect_rows(Path(args.out), list(TASKS), [BASELINE, *READINGS], list(SEEDS))
     print("| task | delta | reading | seeds | mean [95% CI] | Wilcoxon p | lower end > -delta |")
     print("|---|---:|---|---:|---|---:|---|")

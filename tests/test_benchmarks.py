@@ -352,3 +352,34 @@ def test_the_ablation_rule_finds_a_helpful_beta_and_a_default_worse_beyond_delta
     assert ("worse beyond delta |" in out) == (default_offset < -10)
     assert "| QMIX | 10 | +2.00 [+1.25, +2.75] |" in out and "described only |" in out
     assert "Helpful at: EMIX-beta0.1." in out and f"The default reading {reading}" in out
+
+
+@pytest.mark.parametrize("climbing_offset, verdict", [(1.0, "becomes"), (-2.0, "does not become")])
+def test_the_surprise_rule_makes_scaled_the_default_only_where_every_task_clears_minus_delta(
+    tmp_path, capsys, climbing_offset, verdict
+):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_report
+
+    surprise_rule = load_script("surprise_rule")
+    wobble = np.array([0.5, -0.5] * 5)  # sd 0.527, t(9) = 2.262: intervals of +-0.377
+    # EMIX-scaled - TwinQMIX per task; delta is 5% of the payoff range for the matrix games (climbing
+    # 2.05, penalty 5.5) and of TwinQMIX's gain over the untrained -300 on simple_spread (200: 10).
+    scaled = {"climbing": climbing_offset, "penalty": 1.0, "simple_spread": -9.0}
+    rows = []
+    for task in ("climbing", "penalty", "simple_spread"):
+        base = -100.0 if task == "simple_spread" else 0.0
+        for method, offset in (("TwinQMIX", 0.0), ("EMIX-frozen", 0.0), ("EMIX-scaled", scaled[task])):
+            for seed, final in enumerate(base + offset + (0 * wobble if method == "TwinQMIX" else wobble)):
+                rows += [
+                    learning_row(task, method, seed, step, ret, float("nan"), 1.0)
+                    for step, ret in ((0, -300.0), (100, final))
+                ]
+    learning_report.write_combined_csv(rows, tmp_path / "learning.csv")
+    assert surprise_rule.main(["--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    clears = "yes" if climbing_offset > 0 else "NO"  # -2.0 - 0.377 is below -2.05
+    assert f"| climbing | 2.05 | EMIX-scaled | 10 | {climbing_offset:+.3f} [" in out and f"| {clears} |" in out
+    assert "| simple_spread | 10 | EMIX-scaled | 10 | -9.000 [-9.377, -8.623] | 0.00195 | yes |" in out
+    assert f"`scaled` {verdict} the default" in out
+    assert "For comparison, EMIX-frozen: every lower end clears -delta: True; positive means: 0 (2 needed)." in out
