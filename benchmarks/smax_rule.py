@@ -129,7 +129,6 @@ def compare_map(
     :param baseline: the method rliable's probability of improvement is taken over
     """
     scores = run_scores(rows)
-    print(f"## {task}\n")
     print("| method | " + " | ".join(f"seed {s}" for s in SEEDS) + " | final: mean [95% CI] | AUC: mean [95% CI] |")
     print("|---|" + "---:|" * len(SEEDS) + "---|---|")
     finals = {}
@@ -182,6 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = collect_rows(out, list(MAPS), [*METHODS, *BETAS], list(SEEDS))
     for task in MAPS:
         if any(r["task"] == task for r in rows):
+            print(f"## {task}\n")
             compare_map(rows, task, METHODS, PAIRS, "QMIX")
             if any(r["task"] == task and r["method"] in BETAS for r in rows):
                 print(f"### beta ablation on {task}\n")
