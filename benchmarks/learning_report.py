@@ -161,7 +161,8 @@ def _plot_curves(ax: Any, rows: Sequence[dict[str, Any]], key: str, methods: Seq
 
 def plot_results(rows: Sequence[dict[str, Any]], out_dir: Path, tasks: Sequence[str], methods: Sequence[str]) -> None:
     """
-    Write ``learning_<task>.png`` for every task with results, and ``energy_ratio.png``.
+    Write ``learning_<task>.png`` for every task with results (the greedy return, and the greedy
+    win rate where the runs have one), and ``energy_ratio.png``.
 
     :param rows: rows of :func:`collect_rows`
     :param out_dir: where the PNGs go
@@ -175,11 +176,17 @@ def plot_results(rows: Sequence[dict[str, Any]], out_dir: Path, tasks: Sequence[
 
     tasks = [t for t in tasks if any(r["task"] == t for r in rows)]
     for task in tasks:
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        _plot_curves(ax, [r for r in rows if r["task"] == task], "eval_return_mean", methods)
-        ax.set_ylabel("greedy team return")
-        ax.set_title(f"{task}: mean over seeds, 95% t-interval")
-        ax.legend(loc="best")
+        task_rows = [r for r in rows if r["task"] == task]
+        # SMAX's runs also have a greedy win rate (the paper's metric): a second panel.
+        keys = {"eval_return_mean": "greedy team return"}
+        if any(not math.isnan(r.get("eval_win_rate", math.nan)) for r in task_rows):
+            keys["eval_win_rate"] = "greedy win rate"
+        fig, axes = plt.subplots(1, len(keys), figsize=(7 * len(keys), 4.5), squeeze=False)
+        for ax, (key, label) in zip(axes[0], keys.items()):
+            _plot_curves(ax, task_rows, key, methods)
+            ax.set_ylabel(label)
+            ax.set_title(f"{task}: {label}, mean over seeds, 95% t-interval", fontsize=10)
+            ax.legend(loc="best")
         fig.tight_layout()
         fig.savefig(out_dir / f"learning_{task}.png", dpi=100)
         plt.close(fig)

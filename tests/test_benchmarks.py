@@ -383,3 +383,20 @@ def test_the_surprise_rule_makes_scaled_the_default_only_where_every_task_clears
     assert "| simple_spread | 10 | EMIX-scaled | 10 | -9.000 [-9.377, -8.623] | 0.00195 | yes |" in out
     assert f"`scaled` {verdict} the default" in out
     assert "For comparison, EMIX-frozen: every lower end clears -delta: True; positive means: 0 (2 needed)." in out
+
+
+def test_the_learning_curve_gets_a_win_rate_panel_where_the_runs_have_win_rates(tmp_path):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_report
+    from matplotlib.image import imread
+
+    rows = [
+        learning_row(task, "QMIX", seed, step, 1.0 + step, win if task == "smax-3m" else float("nan"), 1.0)
+        for task, win in (("smax-3m", 0.5), ("climbing", 0.0))
+        for seed in (0, 1)
+        for step in (0, 50)
+    ]
+    learning_report.plot_results(rows, tmp_path, ["smax-3m", "climbing"], ["QMIX"])
+    # One panel is 7 inches at 100 dpi; the win rate adds a second beside the return.
+    assert imread(tmp_path / "learning_smax-3m.png").shape[1] == 1400
+    assert imread(tmp_path / "learning_climbing.png").shape[1] == 700
