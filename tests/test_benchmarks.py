@@ -303,9 +303,9 @@ def test_the_smax_rule_judges_paired_win_rates_by_the_plans_intervals(tmp_path, 
     assert smax_rule.main(["--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| QMIX | 50.0 (25.0) | 60.0 (30.0) | 70.0 (35.0) | 80.0 (40.0) | 90.0 (45.0) | 70.0 [" in out
-    assert "| EMIX - QMIX | 5 | +10.0 [+8.0, +12.0] |" in out  # t(4) = 2.776, sd 1.58: +-1.96 (below: sd 4.12, +-5.12)
+    assert "| EMIX - QMIX | 5 | +10.0 [+8.0, +12.0] |" in out  # t(4) = 2.776, sd 1.58: +-1.96
     assert "| EMIX better than QMIX |" in out
-    assert "| TwinQMIX - QMIX | 5 | +0.0 [-5.1, +5.1] |" in out and "no difference detected |" in out
+    assert "| TwinQMIX - QMIX | 5 | +0.0 [-5.1, +5.1] |" in out and "no difference detected |" in out  # sd 4.12
     assert "EMIX-beta0.1 worse than TwinQMIX |" in out
     assert "| EMIX-beta0.001 - TwinQMIX | 4 |" in out and "open (cells missing) |" in out
     ablation = out.split("### beta ablation")[1]
@@ -370,7 +370,8 @@ def test_the_surprise_rule_makes_scaled_the_default_only_where_every_task_clears
     for task in ("climbing", "penalty", "simple_spread"):
         base = -100.0 if task == "simple_spread" else 0.0
         for method, offset in (("TwinQMIX", 0.0), ("EMIX-frozen", 0.0), ("EMIX-scaled", scaled[task])):
-            for seed, final in enumerate(base + offset + (0 * wobble if method == "TwinQMIX" else wobble)):
+            noise = np.zeros(10) if method == "TwinQMIX" else wobble
+            for seed, final in enumerate(base + offset + noise):
                 rows += [
                     learning_row(task, method, seed, step, ret, float("nan"), 1.0)
                     for step, ret in ((0, -300.0), (100, final))
