@@ -124,7 +124,7 @@ def write_combined_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
         writer = csv.DictWriter(file, fieldnames=CSV_FIELDS)
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: format_cell(row[k]) for k in CSV_FIELDS})
+            writer.writerow({k: format_cell(row.get(k, math.nan)) for k in CSV_FIELDS})
 
 
 def curve(rows: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

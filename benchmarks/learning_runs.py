@@ -43,16 +43,28 @@ CSV_FIELDS = (
     "eval_win_rate",
     "energy_ratio",
     "surprise_to_reward",
+    "head_gap",
+    "oldest_head_min",
+    "replay_ratio",
     "wall_time_s",
 )
 # The surprise term's train/ diagnostics (docs/metrics.md), averaged between evaluations.
 DIAGNOSTICS = ("energy_ratio", "surprise_to_reward")
+# Every train/ metric a row keeps: the diagnostics and the Maxmin heads' (docs/metrics.md).
+TRAIN_METRICS = (*DIAGNOSTICS, "head_gap", "oldest_head_min")
+# The probe's rounds: 64 collected episodes each; epsilon over 100k steps (about 3,900 gradient
+# steps of QMIX-moresteps on smax-3m, JaxMARL's count).
+SMAX_PROBE_CADENCE = {"train_freq": (64, "episode"), "exploration_steps": 100_000}
 # The paper's methods, EMIX under each reading of its surprise term (docs/algorithm.md), and overlap_learning.
 BENCH_METHODS: dict[str, dict[str, Any]] = {
     **METHODS,
     **{f"EMIX-{reading}": {**METHODS["EMIX"], "surprise_update": reading} for reading in SURPRISE_UPDATES},
     # The paper's beta study (0.001, 0.01, 0.1 with two target mixers; 0.01 is EMIX itself).
     **{f"EMIX-beta{beta:g}": {**METHODS["EMIX"], "beta": beta} for beta in (0.001, 0.01, 0.1)},
+    # The SMAX cadence probe (results/smax_cadence/PLAN.md): two ways to the anchors' replay ratio
+    # (about 18 real sampled transitions per env step): more gradient steps, or bigger batches.
+    "QMIX-moresteps": {**METHODS["QMIX"], **SMAX_PROBE_CADENCE, "gradient_steps": 36, "batch_size": 32},
+    "QMIX-bigbatch": {**METHODS["QMIX"], **SMAX_PROBE_CADENCE, "gradient_steps": 4, "batch_size": 288},
     # The learning-parity check of overlap_learning (docs/results.md): the same methods, steps overlapped.
     **{f"{name}-overlap": {**METHODS[name], "overlap_learning": True} for name in ("EMIX", "QMIX")},
 }
@@ -143,8 +155,8 @@ class LearningCurveCallback(BaseCallback):
     :param total_timesteps: where to stop: training stops exactly there (episodes end at
         different times, and an exact budget keeps every seed's curve on the same grid)
     :param on_row: called after every evaluation with ``timesteps``, ``eval_return_mean``,
-        ``eval_return_std``, ``eval_win_rate`` (NaN without wins) and the :data:`DIAGNOSTICS`
-        (NaN when no gradient step recorded one)
+        ``eval_return_std``, ``eval_win_rate`` (NaN without wins), the :data:`TRAIN_METRICS`
+        (NaN when no gradient step recorded one) and ``replay_ratio`` (:attr:`EMIX.replay_ratio`)
     """
 
     def __init__(
@@ -163,7 +175,7 @@ class LearningCurveCallback(BaseCallback):
         self.eval_seed = eval_seed
         self.total_timesteps = total_timesteps
         self.on_row = on_row
-        self._diagnostics: dict[str, list[float]] = {key: [] for key in DIAGNOSTICS}
+        self._diagnostics: dict[str, list[float]] = {key: [] for key in TRAIN_METRICS}
         self._seen_updates = 0
         self._next_eval = 0
 
@@ -186,7 +198,7 @@ class LearningCurveCallback(BaseCallback):
         self._read_energy()
         result = evaluate_team(self.model, self.eval_env, self.n_eval_episodes, self.eval_seed)
         diagnostics = {key: float(np.mean(values)) if values else math.nan for key, values in self._diagnostics.items()}
-        self._diagnostics = {key: [] for key in DIAGNOSTICS}
+        self._diagnostics = {key: [] for key in TRAIN_METRICS}
         self.on_row(
             {
                 "timesteps": self.num_timesteps,
@@ -194,6 +206,7 @@ class LearningCurveCallback(BaseCallback):
                 "eval_return_std": result.return_std,
                 "eval_win_rate": math.nan if result.win_rate is None else result.win_rate,
                 **diagnostics,
+                "replay_ratio": self.model.replay_ratio,
             }
         )
         self._schedule_next()
@@ -339,10 +352,7 @@ def read_run_csv(path: Path) -> list[dict[str, Any]]:
                     "method": row["method"],
                     "seed": int(row["seed"]),
                     "timesteps": int(row["timesteps"]),
-                    **{
-                        k: float(row[k]) if row.get(k) else math.nan
-                        for k in ("eval_return_mean", "eval_return_std", "eval_win_rate", *DIAGNOSTICS, "wall_time_s")
-                    },
+                    **{k: float(row[k]) if row.get(k) else math.nan for k in CSV_FIELDS[4:]},
                 }
             )
     return rows

@@ -76,7 +76,7 @@ def check_update_arguments(
     :param beta: weight of the surprise term, at least 0
     :param max_grad_norm: gradient-norm clip, above 0
     :param gradient_steps: gradient steps per ``train_freq``, at least 0
-    :param target_update_interval: collected episodes between target updates, at least 1
+    :param target_update_interval: gradient steps between target updates, at least 1
     """
     if not callable(learning_rate):
         lr_ok = _number(learning_rate) and learning_rate > 0
@@ -94,7 +94,7 @@ def check_update_arguments(
         target_update_interval,
         target_update_interval >= 1,
         ">= 1",
-        "collected episodes between target updates",
+        "gradient steps between target updates",
     )
 
 

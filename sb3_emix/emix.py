@@ -94,7 +94,8 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         random surprise mixer on raw inputs)
     :param n_target_mixers: number m of target mixers; the TD target takes their minimum
     :param mixer: ``"qmix"`` (monotonic hypernetwork mixer) or ``"vdn"`` (sum)
-    :param target_update_interval: collected episodes between target updates
+    :param target_update_interval: gradient steps between target updates (the paper's 200
+        episodes at PyMARL's one gradient step per episode); the same at any cadence
     :param exploration_initial_eps: initial per-agent epsilon
     :param exploration_final_eps: final per-agent epsilon
     :param exploration_steps: joint env steps over which epsilon anneals linearly
@@ -198,7 +199,8 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         self.exploration_steps = exploration_steps
         self.max_grad_norm, self.overlap_learning = max_grad_norm, overlap_learning
         self.exploration_rate = exploration_initial_eps
-        self._n_target_updates = 0
+        # Real (unpadded) transitions in the batches drawn for gradient steps: the replay ratio's numerator.
+        self._n_sampled_transitions = 0
         # Its own generator (saved): methods given one seed explore alike until their policies differ.
         self._exploration_rng = np.random.default_rng(derived_seed(seed, "exploration"))
         # What load() needs to rebuild the team env around a ParallelEnv, read from the env (its owner).
@@ -259,23 +261,9 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         self.exploration_rate = start + (end - start) * progress
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
 
-    def _on_episode_end(self) -> None:
-        """Target updates count collected episodes (``target_update_interval``)."""
-        if self._episode_num % self.target_update_interval == 0:
-            self._update_targets()
-
-    @_learner_synced()
-    def _update_targets(self) -> None:
-        """The targets copy the online weights after the last round of steps."""
-        # The first update fills every head, so the untrained initial mixer never enters the min;
-        # after it, one head in turn (round robin) takes each snapshot.
-        m = self.n_target_mixers
-        self.policy.update_targets(range(m) if self._n_target_updates == 0 else [self._n_target_updates % m])
-        self._n_target_updates += 1
-
     def _loss_settings(self) -> LossSettings:
         """The settings a gradient step reads, as they are now."""
-        return LossSettings(self.gamma, self.beta, self.max_grad_norm)
+        return LossSettings(self.gamma, self.beta, self.max_grad_norm, self.target_update_interval)
 
     def _loss(self, batch: EpisodeBatch, n_real: th.Tensor | None = None) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """
@@ -300,12 +288,23 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         settings = self._loss_settings()
         # Drawn lazily: start_round checks for a dead learner process first.
-        batches = (self.replay_buffer.sample(batch_size) for _ in range(gradient_steps))
+        batches = (self._sample(batch_size) for _ in range(gradient_steps))
         if self.overlap_learning:
             self._overlap_learning().start_round(batches, settings, self._n_updates)
             return
         logs = [gradient_step(self.policy, batch, settings, self._n_updates, self._count_update) for batch in batches]
         self._record_train_logs(mean_statistics(logs))
+
+    def _sample(self, batch_size: int) -> EpisodeBatch:
+        """One batch for a gradient step, its real transitions counted in :attr:`replay_ratio`."""
+        batch = self.replay_buffer.sample(batch_size)
+        self._n_sampled_transitions += int(batch.mask.sum())
+        return batch
+
+    @property
+    def replay_ratio(self) -> float:
+        """Real transitions sampled for gradient steps per joint env step collected (0 before any step)."""
+        return self._n_sampled_transitions / max(1, self.num_timesteps)
 
     def _finish_gradient_steps(self, take_optimizer: bool = False) -> None:
         """
@@ -343,6 +342,7 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         if not statistics:
             return
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/replay_ratio", self.replay_ratio)
         for key, value in statistics.items():
             self.logger.record(f"train/{key}", value)
 
@@ -432,10 +432,8 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
                     self._last_rnn_states = (hidden, prev)
                     self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
                     self._on_step()
-                    for _ in range(int(dones.sum())):
-                        n_episodes += 1
-                        self._episode_num += 1
-                        self._on_episode_end()
+                    n_episodes += int(dones.sum())
+                    self._episode_num += int(dones.sum())
                 if dones.any() and log_interval is not None and self._episode_num % log_interval < dones.sum():
                     self.dump_logs()
                 if not keep_going:

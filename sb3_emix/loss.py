@@ -30,11 +30,30 @@ class LossSettings(NamedTuple):
     :param gamma: discount factor
     :param beta: weight of the surprise term
     :param max_grad_norm: clip of the global gradient norm
+    :param target_update_interval: gradient steps between target updates
     """
 
     gamma: float
     beta: float
     max_grad_norm: float
+    target_update_interval: int
+
+
+def update_targets_if_due(policy: EMIXPolicy, n_updates: int, interval: int) -> None:
+    """
+    After gradient step ``n_updates``, refresh the targets every ``interval`` gradient steps:
+    the agent, and the mixer into one target head in turn (the first refresh fills every head,
+    so the untrained initial mixer never enters the min). The m heads then hold mixer snapshots
+    ``interval`` gradient steps apart, whatever the env copies and the cadence.
+
+    :param policy: the policy
+    :param n_updates: gradient steps taken, this one included
+    :param interval: gradient steps between target updates
+    """
+    if n_updates % interval:
+        return
+    k, m = n_updates // interval, policy.n_target_mixers
+    policy.update_targets(range(m) if k == 1 else [(k - 1) % m], n_updates)
 
 
 def observation_std(obs: th.Tensor) -> th.Tensor:
@@ -148,6 +167,36 @@ def agent_q_values(policy: EMIXPolicy, batch: EpisodeBatch) -> ChosenQ:
     return ChosenQ(q, q_target, q_next)
 
 
+@th.no_grad()
+def head_statistics(
+    heads: th.Tensor, snapshot_steps: th.Tensor, mask: th.Tensor, n_real: th.Tensor
+) -> dict[str, th.Tensor]:
+    """
+    How far apart the Maxmin's target heads are, as sums over real transitions divided by
+    ``n_real`` (so that a batch's chunks add up): ``head_gap_abs`` (mean of the heads minus their
+    min), ``q_next_abs`` (|mean of the heads|; :func:`batch_statistics` logs their ratio as
+    ``head_gap``) and ``oldest_head_min`` (share of transitions where the head with the oldest
+    snapshot is the min; NaN while every head holds the same snapshot).
+
+    :param heads: [m, B, T] the target mixers' Q_tot of the next step
+    :param snapshot_steps: [m] the gradient step of each head's snapshot
+    :param mask: [B, T] real transitions
+    :param n_real: real transitions of the whole batch
+    :return: the three sums
+    """
+    mean = heads.mean(0)
+    oldest = snapshot_steps.argmin()
+    if bool((snapshot_steps == snapshot_steps[oldest]).all()):
+        oldest_min = heads.new_tensor(math.nan)
+    else:
+        oldest_min = ((heads.argmin(0) == oldest) * mask).sum() / n_real
+    return {
+        "head_gap_abs": ((mean - heads.min(0).values) * mask).sum() / n_real,
+        "q_next_abs": (mean.abs() * mask).sum() / n_real,
+        "oldest_head_min": oldest_min,
+    }
+
+
 def emix_loss(
     policy: EMIXPolicy,
     batch: EpisodeBatch,
@@ -174,11 +223,12 @@ def emix_loss(
     q_tot = policy.mixer(chosen.taken, batch.state[:, :t]).squeeze(0)  # [B, T]
     with th.no_grad():
         # Maxmin: the smallest of the m target mixers (the m latest mixer snapshots).
-        q_tot_next = policy.mixer_targets(chosen.next, batch.state[:, 1:]).min(0).values  # [B, T]
+        heads = policy.mixer_targets(chosen.next, batch.state[:, 1:])  # [m, B, T]
+        q_tot_next = heads.min(0).values  # [B, T]
         # Only a true terminal stops bootstrapping; a time limit (truncation) bootstraps.
         target = batch.rewards + settings.gamma * (1.0 - batch.terminated) * q_tot_next  # [B, T]
 
-    stats: dict[str, th.Tensor] = {}
+    stats = head_statistics(heads, policy.target_snapshot_steps, mask, n_real) if len(heads) > 1 else {}
     if policy.use_surprise:
         with th.no_grad():
             # Algorithm 1: only theta is updated; E is a stop-gradient term of the target, and
@@ -216,7 +266,7 @@ def gradient_step(
     :param policy: the policy to train (its optimizer steps)
     :param batch: sampled episodes
     :param settings: gamma, beta and the gradient clip
-    :param n_updates: gradient steps taken before this one, for error messages
+    :param n_updates: gradient steps taken before this one (the target updates count them)
     :param on_update: called right after the optimizer step, as part of it: a Ctrl-C lands
         before both or after both, so the caller's update count always matches the weights
     :return: the step's statistics
@@ -245,6 +295,7 @@ def gradient_step(
         with deferred_interrupt():
             saved = None  # from here the step is taken whole: the statistics belong to it
             policy.optimizer.step()
+            update_targets_if_due(policy, n_updates + 1, settings.target_update_interval)
             on_update()
     except BaseException:
         if saved is not None:
@@ -259,9 +310,13 @@ def batch_statistics(totals: dict[str, th.Tensor]) -> dict[str, float]:
 
     :param totals: each statistic of :func:`emix_loss`, summed over the batch's chunks
     :return: floats, with ``surprise_to_reward`` (``mean|term| / mean|r|``, NaN without
-        reward) in place of ``reward_abs``
+        reward) in place of ``reward_abs`` and ``head_gap`` (``head_gap_abs / q_next_abs``) in
+        place of those two
     """
     values = dict(zip(totals, th.stack(list(totals.values())).tolist()))
+    if "head_gap_abs" in values:
+        gap, q_abs = values.pop("head_gap_abs"), values.pop("q_next_abs")
+        values["head_gap"] = gap / q_abs if q_abs > 0 else math.nan
     if "reward_abs" in values:
         reward_abs = values.pop("reward_abs")
         values["surprise_to_reward"] = values["surprise_abs"] / reward_abs if reward_abs > 0 else math.nan

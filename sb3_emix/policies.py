@@ -159,6 +159,8 @@ class EMIXPolicy(BasePolicy):
         self.agent_target.load_state_dict(self.agent.state_dict())
         for head in range(n_target_mixers):
             self.mixer_targets.copy_head_from(self.mixer, head)
+        # The gradient step each target mixer's snapshot was taken at (saved, shared with the learner).
+        self.register_buffer("target_snapshot_steps", th.zeros(n_target_mixers, dtype=th.long))
         for module in (self.agent_target, self.mixer_targets, self.surprise_mixer):
             if module is not None:
                 module.requires_grad_(False)
@@ -174,17 +176,20 @@ class EMIXPolicy(BasePolicy):
             }
         return self.mixer_class(self.n_agents, self.state_dim, n_heads, **kwargs)
 
-    def update_targets(self, mixer_heads: Iterable[int]) -> None:
+    @th.no_grad()
+    def update_targets(self, mixer_heads: Iterable[int], n_updates: int) -> None:
         """
         Copy agent -> target agent and the mixer into the given target heads (one in the round
         robin, every head at the first update), so the m target mixers hold the m most recent mixer
         snapshots. The surprise mixer is fixed: its own target.
 
         :param mixer_heads: which target mixers receive the snapshot
+        :param n_updates: gradient steps taken so far (recorded as the snapshot's step)
         """
         self.agent_target.load_state_dict(self.agent.state_dict())
         for head in mixer_heads:
             self.mixer_targets.copy_head_from(self.mixer, head)
+            self.target_snapshot_steps[head] = n_updates
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -12,6 +12,7 @@ from toy_env import ToyEnv
 
 from sb3_emix.agents import AgentSnapshot
 from sb3_emix.buffers import EpisodeBatch
+from sb3_emix.loss import update_targets_if_due
 from sb3_emix.mixers import QMixer
 from sb3_emix.surprise import SurpriseMixer
 
@@ -72,7 +73,7 @@ def test_beta0_single_target_equals_double_q_qmix_loss():
     model = toy_model(ToyEnv(masks=True, max_steps=5, terminate_at=4), beta=0.0, n_target_mixers=1)
     batch = collected(model)
     # Make the target networks differ from the online ones so the test sees which is used where.
-    model.policy.update_targets([0])
+    model.policy.update_targets([0], 0)
     with th.no_grad():
         for p in model.policy.agent.parameters():
             p.add_(0.1 * th.randn_like(p))
@@ -141,20 +142,19 @@ def test_energy_is_invariant_to_agent_order_and_ignores_dead_agents():
 
 
 def test_target_mixers_hold_the_last_m_snapshots_round_robin():
-    model = toy_model(n_target_mixers=3, target_update_interval=1)
+    model = toy_model(n_target_mixers=3, target_update_interval=2)
     policy = model.policy
     snapshots = []
-    for k in range(5):
+    for n_updates in range(1, 11):  # 5 target updates, at gradient steps 2, 4, ..., 10
         with th.no_grad():
             for p in policy.mixer.parameters():
                 p.add_(th.randn_like(p))
-        model._episode_num = k + 1
-        model._on_episode_end()
-        snapshots.append([p[0].clone() for p in policy.mixer.parameters()])
-    assert model._n_target_updates == 5
-    last = snapshots[-3:]
-    for update, snap in zip(range(2, 5), last):
-        head = update % 3
+        update_targets_if_due(policy, n_updates, 2)
+        if n_updates % 2 == 0:
+            snapshots.append([p[0].clone() for p in policy.mixer.parameters()])
+    # Heads 0, 1, 2 hold the snapshots of updates 4, 5 and 3: gradient steps 8, 10 and 6.
+    assert policy.target_snapshot_steps.tolist() == [8, 10, 6]
+    for head, snap in zip((2, 0, 1), snapshots[-3:]):
         for target, param in zip(policy.mixer_targets.parameters(), snap):
             th.testing.assert_close(target[head], param)
     # The Maxmin target is the element-wise minimum over those snapshots.
@@ -170,8 +170,8 @@ def test_the_first_target_update_fills_every_head_so_the_initial_mixer_never_ent
     with th.no_grad():
         for p in policy.mixer.parameters():
             p.add_(th.randn_like(p))
-    model._episode_num = 1
-    model._on_episode_end()
+    update_targets_if_due(policy, 1, 1)
+    assert policy.target_snapshot_steps.tolist() == [1, 1, 1]
     for target, param in zip(policy.mixer_targets.parameters(), policy.mixer.parameters()):
         for head in range(3):
             th.testing.assert_close(target[head], param[0])

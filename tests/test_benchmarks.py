@@ -117,10 +117,11 @@ def test_part_timer_takes_nested_calls_off_their_caller_and_restores_what_it_wra
 
 
 def learning_row(task: str, method: str, seed: int, step: int, ret: float, win: float, wall: float) -> dict:
-    """One evaluation row of a learning run, as learning.csv holds it (no surprise diagnostics)."""
+    """One evaluation row of a learning run, as learning.csv holds it (no train/ metrics)."""
     row = dict(task=task, method=method, seed=seed, timesteps=step, eval_return_mean=ret, eval_return_std=1.0)
     nan = float("nan")
-    return {**row, "eval_win_rate": win, "energy_ratio": nan, "surprise_to_reward": nan, "wall_time_s": wall}
+    metrics = dict.fromkeys(("energy_ratio", "surprise_to_reward", "head_gap", "oldest_head_min", "replay_ratio"), nan)
+    return {**row, "eval_win_rate": win, **metrics, "wall_time_s": wall}
 
 
 def test_the_learning_report_pairs_runs_by_seed():

@@ -20,9 +20,10 @@ def test_after_each_target_update_the_targets_hold_the_agent_and_the_latest_mixe
 
     writers: dict[int, int] = {}  # head -> the update whose snapshot it holds
 
-    def checked_update(mixer_heads) -> None:
+    def checked_update(mixer_heads, n_updates) -> None:
         heads = list(mixer_heads)
-        update(heads)
+        update(heads, n_updates)
+        assert n_updates == model._n_updates + 1  # counted in gradient steps, this one included
         snapshots.append({k: v.clone() for k, v in policy.mixer.state_dict().items()})
         writers.update({head: len(snapshots) - 1 for head in heads})
         for key, value in policy.agent.state_dict().items():
@@ -34,9 +35,10 @@ def test_after_each_target_update_the_targets_hold_the_agent_and_the_latest_mixe
         checks.append(heads)
 
     policy.update_targets = checked_update
-    model.learn(300)  # 50 episodes: 16 target updates, several gradient steps between them
-    assert len(checks) == 16 and checks[:5] == [[0, 1, 2], [1], [2], [0], [1]]
-    assert model._n_updates > 10
+    model.learn(300)  # 50 episodes, one gradient step each once 4 are stored: 15 target updates
+    assert model._n_updates == 47
+    assert len(checks) == 15 and checks[:5] == [[0, 1, 2], [1], [2], [0], [1]]
+    assert policy.target_snapshot_steps.tolist() == [39, 42, 45]
     # The online networks moved, so equality above is not the trivial one of untrained copies.
     first = snapshots[0]
     assert any(not th.equal(first[k], v) for k, v in policy.mixer.state_dict().items())

@@ -34,7 +34,7 @@ def test_a_registered_mixer_is_selectable_by_name_trains_and_round_trips(monkeyp
     assert model._n_updates > 0 and not th.equal(model.policy.mixer.weight, before)
     # The default copy_head_from writes a snapshot into one head and leaves the other alone.
     other = model.policy.mixer_targets.weight[0].clone()
-    model.policy.update_targets([1])
+    model.policy.update_targets([1], model._n_updates)
     assert th.equal(model.policy.mixer_targets.weight[1], model.policy.mixer.weight[0])
     assert th.equal(model.policy.mixer_targets.weight[0], other)
     model.save(tmp_path / "m.zip")

@@ -23,7 +23,7 @@ from sb3_emix.utils import deferred_interrupt
 
 def test_resume_restores_every_piece_of_training_state(tmp_path):
     model = toy_model(n_target_mixers=3, target_update_interval=4, exploration_steps=1000)
-    model.learn(330)  # 55 episodes: 13 target updates, so the next target mixer is head 1
+    model.learn(330)  # 55 episodes, 52 gradient steps: 13 target updates, so the next target mixer is head 1
     model.save(tmp_path / "m")
     model.save_replay_buffer(tmp_path / "b")
     loaded = EMIX.load(tmp_path / "m.zip", env=ToyEnv(), device="cpu")
@@ -31,7 +31,7 @@ def test_resume_restores_every_piece_of_training_state(tmp_path):
     assert loaded.num_timesteps == 330 and loaded._episode_num == 55
     assert loaded.exploration_rate == pytest.approx(model.exploration_rate) and 0.01 < loaded.exploration_rate < 1
     assert loaded._n_updates == model._n_updates > 0
-    assert loaded._n_target_updates == model._n_target_updates == 13
+    assert loaded._n_updates == 52 and loaded.policy.target_snapshot_steps.tolist() == [52, 44, 48]
     for name, tensor in model.policy.mixer_targets.state_dict().items():
         th.testing.assert_close(tensor, loaded.policy.mixer_targets.state_dict()[name])
     saved_opt, loaded_opt = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
@@ -46,13 +46,13 @@ def test_resume_restores_every_piece_of_training_state(tmp_path):
     # Continuing counts on from where it stopped: epsilon keeps annealing, the target phase
     # goes on with head 1, the episode counter and the buffer grow.
     head_before = [p[1].clone() for p in loaded.policy.mixer_targets.parameters()]
-    loaded.learn(18, reset_num_timesteps=False)  # 3 episodes: the 56th triggers update 14
-    assert loaded.num_timesteps == 348 and loaded._episode_num == 58
+    loaded.learn(30, reset_num_timesteps=False)  # 5 episodes, 5 gradient steps: the 56th is update 14
+    assert loaded.num_timesteps == 360 and loaded._episode_num == 60
     assert loaded.exploration_rate < model.exploration_rate
-    assert loaded._n_target_updates == 14
+    assert loaded.policy.target_snapshot_steps.tolist() == [52, 56, 48]
     assert any(not th.equal(a, p[1]) for a, p in zip(head_before, loaded.policy.mixer_targets.parameters()))
-    assert loaded.replay_buffer.size() == 58
-    assert loaded._n_updates == model._n_updates + 3
+    assert loaded.replay_buffer.size() == 60
+    assert loaded._n_updates == model._n_updates + 5
 
 
 def _greedy_return(model, n: int = 30) -> float:

@@ -67,7 +67,8 @@ def test_save_load_round_trip_gives_identical_actions_and_parameters(tmp_path):
         np.testing.assert_array_equal(a, b)
         obs, _, _, _ = env.step(a)
     assert loaded.policy.n_agents == 2 and loaded.policy.obs_dim == 4 and loaded.policy.n_actions == 3
-    assert loaded._n_updates == model._n_updates and loaded._n_target_updates == model._n_target_updates
+    assert loaded._n_updates == model._n_updates
+    assert th.equal(loaded.policy.target_snapshot_steps, model.policy.target_snapshot_steps)
 
 
 def test_load_with_env_continues_training(tmp_path):
