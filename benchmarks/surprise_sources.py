@@ -18,7 +18,7 @@ the correlation with E of the part that moves with q (E minus E with both Q inpu
 statistics' mean); ``network share``, the share of E's variance over snapshots x transitions that
 is the same transition's E changing between snapshots (what the networks' own change puts in
 E, not the transition); and ``sawtooth``, the correlation of the probe's mean E with the
-episodes since the last target update.
+gradient steps since the last target update.
 
 For the Maxmin it prints, per phase of the target updates, how often the head that is the
 oldest snapshot gives the minimum, and the mean of (newest head - min) on the probe.
@@ -45,8 +45,9 @@ class Snapshot:
     """The networks and statistics at one moment of training."""
 
     step: int
-    episodes_since_update: int
+    steps_since_update: int
     n_target_updates: int
+    snapshot_steps: th.Tensor
     agent: th.nn.Module
     agent_target: th.nn.Module
     mixer_targets: th.nn.Module
@@ -67,8 +68,9 @@ class KeepSnapshots(BaseCallback):
             self.snapshots.append(
                 Snapshot(
                     model.num_timesteps,
-                    model._episode_num % model.target_update_interval,
-                    model._n_target_updates,
+                    model._n_updates % model.target_update_interval,
+                    model._n_updates // model.target_update_interval,
+                    policy.target_snapshot_steps.clone(),
                     *(copy.deepcopy(m) for m in (policy.agent, policy.agent_target, policy.mixer_targets)),
                     copy.deepcopy(policy.surprise_scale),
                 )
@@ -121,9 +123,7 @@ def measure(model: EMIX, snapshots: list[Snapshot], batch) -> None:
         values = snap.mixer_targets(q_tg_next, batch.state[:, 1:])  # [m, B, T]
         # Heads that are all one snapshot (before the second target update) have no older one.
         if model.n_target_mixers > 1 and not (values == values[:1]).all():
-            m = values.shape[0]
-            oldest = snap.n_target_updates % m  # the next head to be overwritten
-            newest = (snap.n_target_updates - 1) % m
+            oldest, newest = snap.snapshot_steps.argmin(), snap.snapshot_steps.argmax()
             picked = values.argmin(0)[batch.mask.bool()]
             gap = (values[newest] - values.min(0).values)[batch.mask.bool()]
             heads.append((snap.n_target_updates, float((picked == oldest).float().mean()), float(gap.mean())))
@@ -132,7 +132,7 @@ def measure(model: EMIX, snapshots: list[Snapshot], batch) -> None:
     print(
         f"{'definition':<10} {'mean E':>9} {'std E':>9} {'lag':>7} {'q part':>7} {'network share':>14} {'sawtooth':>9}"
     )
-    since = np.array([s.episodes_since_update for s in snapshots], dtype=float)
+    since = np.array([s.steps_since_update for s in snapshots], dtype=float)
     for name, values in per_definition.items():
         e = np.stack(values)  # [snapshots, transitions]
         network_share = e.var(0).mean() / e.var()

@@ -36,7 +36,7 @@ from stable_baselines3.common.logger import Logger
 import sb3_emix.loss
 from sb3_emix import EMIX
 from sb3_emix.buffers import EpisodeAccumulator
-from sb3_emix.presets import METHODS, SMAX_CADENCE, build_team_env
+from sb3_emix.presets import METHODS, build_team_env
 
 TASKS = {"simple_spread": "simple_spread", "lbf": "lbf-8x8-2p-2f-coop"}
 # The committed figures (docs/performance.md quotes them); only a full run replaces them.
@@ -46,7 +46,7 @@ SMAX_RESULTS = "benchmarks/results/throughput_smax.json"
 SMAX_N_ENVS = (1, 8, 16, 64)
 SMAX_CADENCES: dict[str, dict[str, Any]] = {
     "paper": {"train_freq": (1, "episode"), "gradient_steps": 1},
-    "jaxmarl": dict(SMAX_CADENCE),
+    "jaxmarl": {"train_freq": (128, "step"), "gradient_steps": 8},  # qmix_rnn_smax.yaml's
 }
 # Where an episode's wall time goes, in the order of the loop (docs/performance.md defines each).
 PARTS = ("env", "acting", "storing", "sampling", "forward", "backward", "optimizer", "logging")

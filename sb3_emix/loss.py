@@ -103,7 +103,7 @@ def surprise_term(
         if update_statistics:
             scale.observe([batch], [q], [sigma])
         state, sigma, q, q_next = scale.standardise_inputs(state, sigma, q, q_next)
-    lse, lse_next = policy.surprise_mixer.energy_pair(state, sigma, batch.alive, q, q_next)  # [B, T] each
+    lse, lse_next = policy.surprise_mixer.energy_pair(state, sigma, q, q_next)  # [B, T] each, over all N agents
     non_terminal = 1.0 - batch.terminated  # [B, T]
     energy = (lse_next - lse) * non_terminal
     if scale is None:

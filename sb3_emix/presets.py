@@ -80,16 +80,20 @@ def method_name(settings: dict[str, Any]) -> str:
 
 # SMAX maps with a preset: those of the paper's Table 1 that SMAX has, smallest first.
 SMAX_MAPS = ("3m", "8m", "2s3z", "3s5z", "3s_vs_5z", "5m_vs_6m", "10m_vs_11m")
-# JaxMARL's QMIX cadence on SMAX (baselines/QLearning/config/alg/qmix_rnn_smax.yaml): 16 copies,
-# 128 steps of each between rounds of 8 gradient steps. The paper's (one gradient step per
-# episode) costs about 7x more compute per env step here (docs/usage.md, "SMAX").
+# JaxMARL's QMIX (baselines/QLearning/config/alg/qmix_rnn_smax.yaml) samples 16 real transitions
+# per env step collected: the least the SMAX presets feed their learner.
+SMAX_REPLAY_RATIO = 16
 SMAX_N_ENVS = 16
-SMAX_CADENCE = {"train_freq": (128, "step"), "gradient_steps": 8}
+# Rounds of 64 collected episodes, each followed by 36 gradient steps of 32 episodes: about 18 real
+# sampled transitions per env step whatever the episode length. Chosen by a probe over bigger
+# batches (benchmarks/results/smax_cadence/PLAN.md); epsilon over 100k steps is about 3,900
+# gradient steps on 3m, JaxMARL's count (PyMARL's is about 2,000).
+SMAX_CADENCE = {"train_freq": (64, "episode"), "gradient_steps": 36, "batch_size": 32, "exploration_steps": 100_000}
 
 
 def smax_preset(map_name: str) -> dict[str, Any]:
     """
-    The preset of an SMAX map: EMIX's defaults (the paper's hyperparameters) at JaxMARL's cadence.
+    The preset of an SMAX map: EMIX's defaults (the paper's hyperparameters) fed the anchors' data.
 
     :param map_name: an SMAX map (:data:`SMAX_MAPS`)
     :return: the preset dict
@@ -102,8 +106,8 @@ def smax_preset(map_name: str) -> dict[str, Any]:
         "timesteps": 1_000_000,
         "description": (
             f"SMAX {map_name} (JaxMARL's SMAC in JAX) against the heuristic enemies, {SMAX_N_ENVS} copies; "
-            "the paper's hyperparameters at JaxMARL's cadence (8 gradient steps per 128 steps of the "
-            "copies); greedy win rate reported. Needs the smax extra."
+            "the paper's hyperparameters, 36 gradient steps of 32 episodes after every 64 collected episodes "
+            "(about 18 real sampled transitions per env step); greedy win rate reported. Needs the smax extra."
         ),
     }
 

@@ -73,7 +73,8 @@ class SurpriseMixer(nn.Module):
 
     Three branches (state, the agent's chosen Q-value, the agent's observation std), each
     Linear -> ReLU to ``hidden_dim``, concatenated into Linear -> ReLU -> Linear(1). The energy
-    is the log-sum-exp of V over the agents alive at that step (0 when none is).
+    is the log-sum-exp of V over all N agents, as the paper sums it: a departed agent enters with
+    the inputs the batch holds for it (PyMARL's convention), so a death removes no term.
 
     :param state_dim: state size S
     :param hidden_dim: width of every layer (256 in the paper)
@@ -150,31 +151,27 @@ class SurpriseMixer(nn.Module):
         pre = F.embedding_bag(th.stack(rows, -1).reshape(-1, 5), table, mode="sum", per_sample_weights=weights)
         return pre.reshape(*q.shape, h)
 
-    def _energy(self, pre: th.Tensor, alive: th.Tensor) -> th.Tensor:
-        """Log-sum-exp over alive agents of V, from the first layer's pre-activation [..., N, H]."""
+    def _energy(self, pre: th.Tensor) -> th.Tensor:
+        """Log-sum-exp over the N agents of V, from the first layer's pre-activation [..., N, H]."""
         # In place: the pre-activation is a temporary here.
         v = self.main_net[2](F.relu(pre, inplace=True)).squeeze(-1)  # [..., N]
-        any_alive = alive.any(-1, keepdim=True)
-        # Filling all-dead rows with 0 (not -inf) keeps logsumexp and its gradient finite there.
-        v = v.masked_fill(~alive, -math.inf).masked_fill(~any_alive, 0.0)
-        return th.logsumexp(v, dim=-1) * any_alive.squeeze(-1)
+        return th.logsumexp(v, dim=-1)
 
-    def forward(self, state: th.Tensor, q: th.Tensor, sigma: th.Tensor, alive: th.Tensor) -> th.Tensor:
+    def forward(self, state: th.Tensor, q: th.Tensor, sigma: th.Tensor) -> th.Tensor:
         """
         :param state: [..., S] global states
         :param q: [..., N] each agent's Q-value of its action
         :param sigma: [..., N] std (correction 0) over each agent's observation features
-        :param alive: [..., N] bool, agents present at that step
-        :return: [...] energy, logsumexp over alive agents of V[..., n]
+        :return: [...] energy, logsumexp over the N agents of V[..., n]
         """
         lead = state.shape[:-1]
         steps = th.arange(lead.numel(), device=state.device).reshape(lead)
         pre = self._pre_activation(state.reshape(-1, state.shape[-1]), steps, sigma, q)
-        return self._energy(pre, alive)
+        return self._energy(pre)
 
     @th.no_grad()
     def energy_pair(
-        self, state: th.Tensor, sigma: th.Tensor, alive: th.Tensor, q: th.Tensor, q_next: th.Tensor
+        self, state: th.Tensor, sigma: th.Tensor, q: th.Tensor, q_next: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor]:
         """
         The energy at steps ``0..T-1`` with ``q`` and at steps ``1..T`` with ``q_next``, as two
@@ -183,7 +180,6 @@ class SurpriseMixer(nn.Module):
 
         :param state: [B, T+1, S] global states of whole episodes
         :param sigma: [B, T+1, N] observation stds
-        :param alive: [B, T+1, N] bool, agents present
         :param q: [B, T, N] Q-values at steps 0..T-1
         :param q_next: [B, T, N] Q-values at steps 1..T
         :return: the two energies, each [B, T]
@@ -195,7 +191,7 @@ class SurpriseMixer(nn.Module):
             return th.stack([x[:, :-1], x[:, 1:]])
 
         pre = self._pre_activation(state.reshape(b * t1, -1), pair(steps), pair(sigma), th.stack([q, q_next]))
-        energy = self._energy(pre, pair(alive))
+        energy = self._energy(pre)
         return energy[0], energy[1]
 
 
@@ -318,9 +314,8 @@ class SurpriseScale(nn.Module):
     # (E - mu_E) / sigma_E has std 1 by construction: a clip at 3 leaves typical values alone and
     # bounds the term of an outlier at 3 * beta * rho_r.
     CLIP = 3.0
-    # Only keeps (E - mu_E) / sigma_E defined when every energy seen was the same (no agent alive
-    # anywhere). rho_r needs no floor: a zero reward RMS makes the term 0, and a floor in reward
-    # units would differ per task.
+    # Only keeps (E - mu_E) / sigma_E defined when every energy seen was the same. rho_r needs no
+    # floor: a zero reward RMS makes the term 0, and a floor in reward units would differ per task.
     ENERGY_STD_FLOOR = 1e-6
 
     def __init__(self, state_dim: int) -> None:
@@ -335,7 +330,7 @@ class SurpriseScale(nn.Module):
     def observe(self, chunks: Sequence[EpisodeBatch], q: Sequence[th.Tensor], sigma: Sequence[th.Tensor]) -> None:
         """
         Average one sampled batch into the input statistics: the per-step team reward and the
-        state over real steps, q and sigma over the alive agents of real steps.
+        state over real steps, q and sigma over every agent of real steps (all N enter the energy).
 
         :param chunks: the batch, as one chunk or as its :meth:`~sb3_emix.buffers.EpisodeBatch.chunks`
             (the statistics are updated once, with the moments of the whole)
@@ -350,7 +345,7 @@ class SurpriseScale(nn.Module):
     def _input_samples(batch: EpisodeBatch, q: th.Tensor, sigma: th.Tensor) -> tuple[tuple[th.Tensor, th.Tensor], ...]:
         """The samples and weights of the reward, state, q and sigma statistics in one batch."""
         t = batch.rewards.shape[1]
-        agent_steps = batch.mask.unsqueeze(-1) * batch.alive[:, :t]  # [B, T, N]
+        agent_steps = batch.mask.unsqueeze(-1).expand_as(q)  # [B, T, N]
         return (
             (batch.rewards, batch.mask),
             (batch.state[:, :t], batch.mask),

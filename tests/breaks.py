@@ -26,9 +26,14 @@ TESTS = [
     "tests/test_invariants.py",
     "tests/test_ownership.py",
     "tests/test_energy_sources.py",
+    "tests/test_mixers.py",
+    "tests/test_targets.py",
 ]
 LOSS, POLICIES, EMIX = "sb3_emix/loss.py", "sb3_emix/policies.py", "sb3_emix/emix.py"
 AGENTS, SURPRISE, BUFFERS = "sb3_emix/agents.py", "sb3_emix/surprise.py", "sb3_emix/buffers.py"
+MIXERS_FILE, PRESETS = "sb3_emix/mixers.py", "sb3_emix/presets.py"
+SMAX_STEPS_LINE = '"gradient_steps": 36'
+
 # (name, file, [(original text, its broken replacement), ...])
 BREAKS = [
     ("min -> max over target mixers", LOSS, [(".min(0).values", ".max(0).values")]),
@@ -42,7 +47,14 @@ BREAKS = [
     ("q for q_next in the target mixers", LOSS,
      [("mixer_targets(chosen.next,", "mixer_targets(chosen.taken.detach(),")]),
     ("q for q_next in the energies", LOSS,
-     [("energy_pair(state, sigma, batch.alive, q, q_next)", "energy_pair(state, sigma, batch.alive, q, q)")]),
+     [("energy_pair(state, sigma, q, q_next)", "energy_pair(state, sigma, q, q)")]),
+    ("a departed agent dropped from E (lse over the alive, as log n'/n)", LOSS,
+     [("energy = (lse_next - lse) * non_terminal",
+       "alive = batch.alive.sum(-1).clamp(min=1).log()\n"
+       "    energy = (lse_next - lse + alive[:, 1:] - alive[:, :-1]) * non_terminal")]),
+    ("the scaled statistics of q and sigma over the alive agents only", SURPRISE,
+     [("agent_steps = batch.mask.unsqueeze(-1).expand_as(q)",
+       "agent_steps = batch.mask.unsqueeze(-1) * batch.alive[:, :t]")]),
     ("padding mask dropped", LOSS, [("td = (q_tot - target) * mask", "td = q_tot - target")]),
     ("next action from step t, not t+1", LOSS, [("a_next = q_all[:, 1:]", "a_next = q_all[:, :t]")]),
     # The scaled reading.
@@ -84,8 +96,19 @@ BREAKS = [
     ("target agent copy in update_targets a no-op", POLICIES,
      [("        self.agent_target.load_state_dict(self.agent.state_dict())\n        for head in mixer_heads:",
        "        for head in mixer_heads:")]),
-    ("the first target update fills one head, not every head", EMIX,
-     [("range(m) if self._n_target_updates == 0 else", "[0] if self._n_target_updates == 0 else")]),
+    ("the first target update fills one head, not every head", LOSS,
+     [("range(m) if k == 1 else", "[0] if k == 1 else")]),
+    ("targets counted in collected episodes again", EMIX,
+     [("self.max_grad_norm, self.target_update_interval)", "self.max_grad_norm, 10**9)"),
+      ("from sb3_emix.loss import LossSettings,", "from sb3_emix.loss import update_targets_if_due, LossSettings,"),
+      ("self._episode_num += int(dones.sum())",
+       "self._episode_num += int(dones.sum())\n"
+       "                    for episode in range(self._episode_num - int(dones.sum()) + 1, self._episode_num + 1):\n"
+       "                        update_targets_if_due(self.policy, episode, self.target_update_interval)")]),
+    ("QMIX's weights not made non-negative", MIXERS_FILE,
+     [("w1 = self._mlp(self.hyper_w1, s).abs()", "w1 = self._mlp(self.hyper_w1, s)")]),
+    ("the SMAX presets' replay ratio below the anchors'", PRESETS,
+     [(SMAX_STEPS_LINE, SMAX_STEPS_LINE.replace("36", "8"))]),
     ("GRU state not reset at an episode end", POLICIES,
      [("return hidden.masked_fill(starts[:, None, None], 0.0), prev_actions", "return hidden, prev_actions")]),
     ("gradient clipping removed", LOSS,

@@ -113,32 +113,24 @@ def test_loss_with_energy_adds_beta_times_surprise_on_both_sides():
         sn = policy.surprise_mixer.surp_net(sigma[:, :t, agent : agent + 1])
         v.append(policy.surprise_mixer.main_net(th.cat([s, qn, sn], -1)).squeeze(-1))
     lse = th.logsumexp(th.stack(v, -1), -1)
-    energy = policy.surprise_mixer(batch.state[:, :t], q, sigma[:, :t], batch.alive[:, :t])
+    energy = policy.surprise_mixer(batch.state[:, :t], q, sigma[:, :t])
     th.testing.assert_close(energy, lse)
     assert not th.isclose(loss, q_loss)
     assert "energy_ratio" in stats and th.isfinite(stats["energy_ratio"])
 
 
-def test_energy_is_invariant_to_agent_order_and_ignores_dead_agents():
+def test_energy_is_invariant_to_agent_order_and_sums_over_every_agent():
     th.manual_seed(0)
     mixer = SurpriseMixer(state_dim=5, hidden_dim=16)
     state, q, sigma = th.randn(7, 5), th.randn(7, 3), th.rand(7, 3)
-    alive = th.ones(7, 3, dtype=th.bool)
     perm = th.tensor([2, 0, 1])
-    e = mixer(state, q, sigma, alive)
-    th.testing.assert_close(e, mixer(state, q[:, perm], sigma[:, perm], alive))
-    alive[:, 1] = False
-    two = mixer(state, q[:, [0, 2]], sigma[:, [0, 2]], th.ones(7, 2, dtype=th.bool))
-    dead = mixer(state, q, sigma, alive)
-    th.testing.assert_close(dead, two)
-    # A dead agent's inputs do not matter, and a step with no agent alive has energy 0.
-    q2 = q.clone()
-    q2[:, 1] = 100.0
-    th.testing.assert_close(mixer(state, q2, sigma, alive), dead)
-    none = mixer(state, q.requires_grad_(), sigma, th.zeros(7, 3, dtype=th.bool))
-    assert th.all(none == 0)
-    none.sum().backward()
-    assert th.isfinite(q.grad).all()
+    e = mixer(state, q, sigma)
+    th.testing.assert_close(e, mixer(state, q[:, perm], sigma[:, perm]))
+    # Every agent's term is in the sum (the paper's N, departed agents included): the three
+    # agents' energy is above any two's, by the log of one more exp term.
+    two = mixer(state, q[:, [0, 2]], sigma[:, [0, 2]])
+    one = mixer(state, q[:, [1]], sigma[:, [1]])
+    th.testing.assert_close(e, th.logaddexp(two, one))
 
 
 def test_target_mixers_hold_the_last_m_snapshots_round_robin():
@@ -316,7 +308,6 @@ def test_surprise_mixer_matches_its_dense_layers_and_their_gradients():
     th.manual_seed(3)
     mixer = SurpriseMixer(state_dim=5, hidden_dim=32)
     state, q, sigma = th.randn(4, 6, 5), th.randn(4, 6, 3), th.rand(4, 6, 3)
-    alive = th.ones(4, 6, 3, dtype=th.bool)
     for x in (state, q, sigma):
         x.requires_grad_(True)
     v = [
@@ -326,7 +317,7 @@ def test_surprise_mixer_matches_its_dense_layers_and_their_gradients():
         for n in range(3)
     ]
     dense = th.logsumexp(th.stack(v, -1), -1)
-    fused = mixer(state, q, sigma, alive)
+    fused = mixer(state, q, sigma)
     th.testing.assert_close(fused, dense, rtol=1e-5, atol=1e-5)
     inputs = [state, q, sigma, *mixer.parameters()]
     fused_grads = th.autograd.grad(fused.square().sum(), inputs)
@@ -400,17 +391,15 @@ def test_chunked_backward_gives_the_whole_batch_gradient_step(tmp_path, monkeypa
         th.testing.assert_close(results[1][key], value, rtol=1e-4, atol=1e-6)
 
 
-def test_energy_pair_equals_two_forward_calls_with_dead_agents():
+def test_energy_pair_equals_two_forward_calls():
     th.manual_seed(1)
     mixer = SurpriseMixer(state_dim=5, hidden_dim=16)
     b, t, n = 4, 6, 3
     state, sigma = th.randn(b, t + 1, 5), th.rand(b, t + 1, n)
     q, q_next = th.randn(b, t, n), th.randn(b, t, n)
-    alive = th.rand(b, t + 1, n) > 0.3
-    alive[0, 2] = False  # a step with nobody alive
-    now, after = mixer.energy_pair(state, sigma, alive, q, q_next)
-    th.testing.assert_close(now, mixer(state[:, :t], q, sigma[:, :t], alive[:, :t]))
-    th.testing.assert_close(after, mixer(state[:, 1:], q_next, sigma[:, 1:], alive[:, 1:]))
+    now, after = mixer.energy_pair(state, sigma, q, q_next)
+    th.testing.assert_close(now, mixer(state[:, :t], q, sigma[:, :t]))
+    th.testing.assert_close(after, mixer(state[:, 1:], q_next, sigma[:, 1:]))
 
 
 def test_energies_follow_the_surprise_mixers_weights_when_they_are_written_in_place():
@@ -422,14 +411,14 @@ def test_energies_follow_the_surprise_mixers_weights_when_they_are_written_in_pl
         module.requires_grad_(False)
     b, t, n = 3, 4, 2
     state, sigma = th.randn(b, t + 1, 5), th.rand(b, t + 1, n)
-    q, q_next, alive = th.randn(b, t, n), th.randn(b, t, n), th.ones(b, t + 1, n, dtype=th.bool)
-    mixer.energy_pair(state, sigma, alive, q, q_next)
+    q, q_next = th.randn(b, t, n), th.randn(b, t, n)
+    mixer.energy_pair(state, sigma, q, q_next)
     mixer.load_state_dict(other.state_dict())
-    got, want = mixer.energy_pair(state, sigma, alive, q, q_next), other.energy_pair(state, sigma, alive, q, q_next)
+    got, want = mixer.energy_pair(state, sigma, q, q_next), other.energy_pair(state, sigma, q, q_next)
     th.testing.assert_close(got, want)
     with th.no_grad():
         mixer.main_net[0].weight[:, 20] += 1.0  # a column of the q branch's share only
         fresh = SurpriseMixer(state_dim=5, hidden_dim=16)
         fresh.load_state_dict(mixer.state_dict())
-    now = state[:, :t], q, sigma[:, :t], alive[:, :t]
+    now = state[:, :t], q, sigma[:, :t]
     th.testing.assert_close(mixer(*now), fresh(*now))

@@ -43,18 +43,35 @@ def energies_seen_by_the_loss(model, batch) -> th.Tensor:
     return seen[0]
 
 
+def online_next_actions(model, batch) -> th.Tensor:
+    """[B, T, N] a', the online agent's greedy next actions among the available ones."""
+    prev = th.cat([th.full_like(batch.actions[:, :1], -1), batch.actions], 1)
+    with th.no_grad():
+        q_all, _ = model.policy.agent(batch.obs, prev)
+    return q_all[:, 1:].masked_fill(~batch.action_mask[:, 1:], -th.inf).argmax(-1)
+
+
 @pytest.mark.parametrize("surprise_update", ["frozen", "scaled"])
-def test_the_energy_is_a_function_of_the_target_agent_alone(surprise_update):
+def test_the_energy_reads_the_target_agent_at_the_next_actions_the_online_agent_picks(surprise_update):
     model = model_for(surprise_update, 2)
     batch = batch_for(model)
-    before = energies_seen_by_the_loss(model, batch)
+    before, picked = energies_seen_by_the_loss(model, batch), online_next_actions(model, batch)
+    th.manual_seed(4)
     with th.no_grad():
-        # The same shift for every action: the online agent's greedy choices stay as they were.
-        model.policy.agent.fc2.bias.add_(5.0)
-    th.testing.assert_close(energies_seen_by_the_loss(model, batch), before, rtol=0, atol=1e-12)
+        for p in model.policy.agent.parameters():  # random noise on the online agent alone
+            p.add_(0.15 * th.randn_like(p))
+    after, repicked = energies_seen_by_the_loss(model, batch), online_next_actions(model, batch)
+    real = batch.mask.bool()
+    moved = (picked != repicked).any(-1) & real  # [B, T]: a step where some agent's a' changed
+    assert moved.any() and (real & ~moved).any()
+    # lse (the target agent's values of the actions taken) does not depend on the online agent ...
+    th.testing.assert_close(after[0], before[0], rtol=0, atol=0)
+    # ... and lse' does through a' only: it moves exactly at the steps where a' changed.
+    th.testing.assert_close(after[1][real & ~moved], before[1][real & ~moved], rtol=0, atol=0)
+    assert (after[1][moved] != before[1][moved]).all()
     with th.no_grad():
         model.policy.agent_target.fc2.bias.add_(5.0)
-    assert not th.allclose(energies_seen_by_the_loss(model, batch), before)
+    assert not th.allclose(energies_seen_by_the_loss(model, batch), after)
 
 
 @pytest.mark.parametrize("surprise_update", ["frozen", "scaled"])
@@ -83,12 +100,12 @@ def test_a_toy_env_with_terminals_gets_no_term_at_its_terminal_steps():
     batch = model.replay_buffer.sample(8)
     chosen = agent_q_values(model.policy, batch)
     sigma = observation_std(batch.obs)
-    lse, lse_next = model.policy.surprise_mixer.energy_pair(batch.state, sigma, batch.alive, chosen.target, chosen.next)
+    lse, lse_next = model.policy.surprise_mixer.energy_pair(batch.state, sigma, chosen.target, chosen.next)
     _, term = surprise_term(model.policy, batch, chosen.target, chosen.next, 0.5)
     terminal, real = batch.terminated.bool(), batch.mask.bool()
     assert terminal.any()
-    # Nobody is alive after a true terminal, so lse' = 0 and E would be -lse there: the term is 0 instead.
-    assert (lse_next[terminal] == 0).all() and (lse[terminal] != 0).all()
+    # After a true terminal nothing follows: lse' - lse would measure no transition, so the term is 0 there.
+    assert (lse_next[terminal] != 0).all() and (lse[terminal] != 0).all()
     assert (term[terminal] == 0).all() and (term[real & ~terminal] != 0).all()
 
 

@@ -64,3 +64,18 @@ def test_vdn_returns_one_row_per_head():
     out = mixer(q, s)
     assert out.shape == (2, 5)
     th.testing.assert_close(out[1], q.sum(-1))
+
+
+@pytest.mark.parametrize("mixer_class", [cls for cls in MIXERS.values()])
+def test_q_tot_never_falls_when_one_agents_q_rises(mixer_class):
+    # QMIX's monotonicity (dQ_tot/dq_n >= 0), checked directly on random states, heads and rises.
+    th.manual_seed(0)
+    mixer = mixer_class(n_agents=4, state_dim=6, n_heads=3)
+    with th.no_grad():
+        for p in mixer.parameters():
+            p.mul_(3.0)  # large weights of both signs: a missing |.| would show
+    state, q = th.randn(512, 6), th.randn(512, 4)
+    for agent in range(4):
+        risen = q.clone()
+        risen[:, agent] += th.rand(512) * 2.0
+        assert (mixer(risen, state) >= mixer(q, state) - 1e-6).all(), agent

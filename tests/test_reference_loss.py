@@ -34,7 +34,7 @@ def synthetic_batch(obs_dim: int, state_dim: int, n_actions: int) -> EpisodeBatc
         mask[b, :length] = 1.0
     for b, step in TERMINAL.items():
         terminated[b, step] = 1.0
-        alive[b, step + 1 :] = False  # nobody is left after a true terminal: lse' = 0 there
+        alive[b, step + 1 :] = False  # nobody is left after a true terminal
     alive[0, 3:, 2] = False  # agent 2 leaves episode 0 after step 2
     alive[4, 2, 0] = False  # agent 0 is absent at one step of episode 4
     action_mask = th.rand(B, T + 1, N, n_actions, generator=g) < 0.6
@@ -67,6 +67,9 @@ def model_for(surprise_update: str, n_target_mixers: int):
         for module in (policy.agent_target, policy.mixer_targets):
             for p in module.parameters():
                 p.add_(0.3 * th.randn_like(p))
+        # Untrained, both agents prefer action 0 everywhere; tilted, the target agent often prefers
+        # another, so a' picked by the wrong agent changes the loss.
+        policy.agent_target.fc2.bias.add_(th.tensor([-0.3, 0.0, 0.3], dtype=th.float64))
         # Spread V_surp so its logsumexp is far from a constant and the energy term matters.
         policy.surprise_mixer.main_net[2].weight.mul_(8.0)
     return model
@@ -122,12 +125,10 @@ def reference_loss(model, batch: EpisodeBatch) -> th.Tensor:
         """Std (correction 0) over one agent's observation features."""
         return ((obs - obs.mean()) ** 2).mean().sqrt()
 
-    def energy(net, s: th.Tensor, qs: list, sigmas: list, alive: th.Tensor) -> th.Tensor:
-        """log sum_n exp V_n over the alive agents, V from the dense layers; 0 with nobody alive."""
+    def energy(net, s: th.Tensor, qs: list, sigmas: list) -> th.Tensor:
+        """log sum_n exp V_n over all N agents (departed ones too), V from the dense layers."""
         terms = []
         for n in range(N):
-            if not alive[n]:
-                continue
             features = th.cat(
                 [
                     th.relu(net.state_net[0](s)),
@@ -136,8 +137,6 @@ def reference_loss(model, batch: EpisodeBatch) -> th.Tensor:
                 ]
             )
             terms.append(net.main_net[2](th.relu(net.main_net[0](features)))[0])
-        if not terms:
-            return th.zeros((), dtype=th.float64)
         return th.log(sum(th.exp(v) for v in terms))
 
     q_online, q_target = unroll(agent), unroll(policy.agent_target)
@@ -158,14 +157,14 @@ def reference_loss(model, batch: EpisodeBatch) -> th.Tensor:
 
     standard_state = standard_q = standard_sigma = identity
     if reading == "scaled":
-        # A fresh model: its statistics are this batch's, over real steps (and alive agents).
+        # A fresh model: its statistics are this batch's, over real steps (and every agent).
         def standardiser(samples: list[th.Tensor]):
             stacked = th.stack([x.detach() for x in samples])
             mean = stacked.mean(0)
             var = ((stacked - mean) ** 2).mean(0)
             return lambda x: th.clamp((x - mean) / th.sqrt(var + 1e-8), -10.0, 10.0)
 
-        agent_steps = [(b, t, n) for b, t in steps for n in range(N) if batch.alive[b, t, n]]
+        agent_steps = [(b, t, n) for b, t in steps for n in range(N)]
         standard_state = standardiser([batch.state[b, t] for b, t in steps])
         standard_q = standardiser([taken_target[b, t][n] for b, t, n in agent_steps])
         standard_sigma = standardiser([sigma_of(batch.obs[b, t, n]) for b, t, n in agent_steps])
@@ -178,7 +177,7 @@ def reference_loss(model, batch: EpisodeBatch) -> th.Tensor:
         for u, qs in ((t, taken_target[b, t]), (t + 1, chosen_next[b, t])):
             sigmas = [standard_sigma(sigma_of(batch.obs[b, u, n])) for n in range(N)]
             s = standard_state(batch.state[b, u])
-            lse.append(energy(policy.surprise_mixer, s, [standard_q(x) for x in qs], sigmas, batch.alive[b, u]))
+            lse.append(energy(policy.surprise_mixer, s, [standard_q(x) for x in qs], sigmas))
         energies[b, t] = (lse[1] - lse[0]).detach()
     if reading == "scaled":
         rho_r = math.sqrt(sum(float(batch.rewards[b, t]) ** 2 for b, t in steps) / len(steps))
@@ -226,6 +225,44 @@ def test_loss_and_gradients_equal_the_reference(surprise_update, n_target_mixers
             e = th.zeros_like(g) if e is None else e
             th.testing.assert_close(g, e, rtol=1e-5, atol=1e-7, msg=f"{surprise_update}: {name} gradient")
     assert set(stats) >= {"energy_ratio", "surprise_abs", "reward_abs"}
+
+
+def test_the_reference_batch_has_online_and_target_agents_disagree_on_the_next_action():
+    # Otherwise a double-Q break (a' from the target agent) would leave the loss unchanged.
+    policy = model_for("scaled", 2).policy
+    batch = synthetic_batch(policy.obs_dim, policy.state_dim, policy.n_actions)
+    prev = th.cat([th.full_like(batch.actions[:, :1], -1), batch.actions], 1)
+    with th.no_grad():
+        online, _ = policy.agent(batch.obs, prev)
+        target, _ = policy.agent_target(batch.obs, prev)
+    mask = ~batch.action_mask[:, 1:]
+    disagree = online[:, 1:].masked_fill(mask, -th.inf).argmax(-1) != target[:, 1:].masked_fill(mask, -th.inf).argmax(
+        -1
+    )
+    real = batch.mask.bool().unsqueeze(-1).expand_as(disagree)
+    assert 0.2 < disagree[real].float().mean() < 0.8
+
+
+@pytest.mark.parametrize("surprise_update", SURPRISE_UPDATES)
+def test_changing_only_the_alive_flags_leaves_the_energy_and_the_loss_unchanged(surprise_update):
+    # The energy sums over all N agents, as the paper does: a death changes no input, so no term.
+    batch = None
+    results = []
+    for alive in ("as given", "all present"):
+        model = model_for(surprise_update, 2)
+        policy = model.policy
+        batch = synthetic_batch(policy.obs_dim, policy.state_dim, policy.n_actions)
+        if alive == "all present":
+            batch = batch._replace(alive=th.ones_like(batch.alive))
+        loss, stats = model._loss(batch)
+        results.append((loss.detach(), stats["energy_ratio"], policy.surprise_scale))
+    (loss_a, energy_a, scale_a), (loss_b, energy_b, scale_b) = results
+    assert not th.equal(synthetic_batch(4, 8, 3).alive, th.ones_like(batch.alive))  # the flags did change
+    th.testing.assert_close(loss_a, loss_b, rtol=0, atol=0)
+    th.testing.assert_close(energy_a, energy_b, rtol=0, atol=0)
+    if scale_a is not None:
+        for (name, a), b in zip(scale_a.named_buffers(), scale_b.buffers()):
+            assert th.equal(a, b), name
 
 
 @pytest.mark.parametrize("surprise_update", SURPRISE_UPDATES)

@@ -396,7 +396,7 @@ def test_env_without_state_uses_concatenated_observations():
         (dict(exploration_final_eps=2.0), r"exploration_final_eps must be in \[0, 1\]"),
         (dict(exploration_initial_eps=-0.1), r"exploration_initial_eps must be in \[0, 1\]"),
         (dict(exploration_steps=-5), "exploration_steps must be >= 0"),
-        (dict(target_update_interval=0), "target_update_interval must be >= 1"),
+        (dict(target_update_interval=0), r"target_update_interval must be >= 1 \(gradient steps between target"),
         (dict(learning_starts=-1), "learning_starts must be >= 0"),
         (dict(max_grad_norm=0), "max_grad_norm must be > 0"),
         (dict(beta=float("nan")), "beta must be >= 0"),

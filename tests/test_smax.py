@@ -211,3 +211,17 @@ def test_evaluate_team_counts_the_wins_of_the_episodes_it_evaluates(env):
     result = evaluate_team(model, env, 6, seed=0)
     assert result.n_episodes == 6 and result.win_rate is not None and 0 <= result.win_rate <= 1
     assert evaluate_team(model, env, 6, seed=0) == result  # the same episodes again
+
+
+def test_the_smax_presets_feed_the_learner_at_least_the_anchors_transitions_per_env_step():
+    pytest.importorskip("jaxmarl")
+    from sb3_emix.presets import SMAX_REPLAY_RATIO, build_team_env, get_preset
+
+    preset = get_preset("smax-3m")
+    small = {"policy_kwargs": SMALL["policy_kwargs"], "device": "cpu"}
+    model = EMIX("MlpPolicy", build_team_env("smax-3m"), seed=0, **preset["model_kwargs"], **small)
+    model.learn(3_000)  # past learning_starts and a few rounds
+    before, steps = model._n_sampled_transitions, model.num_timesteps
+    model.learn(6_000, reset_num_timesteps=False)
+    ratio = (model._n_sampled_transitions - before) / (model.num_timesteps - steps)
+    assert ratio >= SMAX_REPLAY_RATIO and model.replay_ratio > 0

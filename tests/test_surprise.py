@@ -45,14 +45,12 @@ def test_the_term_scales_with_the_reward():
 
 def test_the_term_is_clipped_at_c_reward_rms():
     batch = batch_and_model()
-    # One non-terminal real step (the last of a truncated episode) whose next row has nobody alive
-    # (lse' = 0): with V shifted by 1e3, its E is about -1e3, some sqrt(20) stds from the mean.
-    alive = batch.alive.clone()
-    alive[2, 6] = False
-    batch = batch._replace(alive=alive)
+    # One non-terminal real step (the last of a truncated episode) whose next observations are
+    # 1e3 times larger: its E is an outlier, some 4 stds from the mean.
+    obs = batch.obs.clone()
+    obs[2, 6] *= 1e3
+    batch = batch._replace(obs=obs)
     model = model_for("scaled", 2)
-    with th.no_grad():
-        model.policy.surprise_mixer.main_net[2].bias.add_(1e3)
     b, t, n = batch.actions.shape
     q = th.randn(b, t, n, dtype=th.float64)
     _, term = surprise_term(model.policy, batch, q, q, BETA)
@@ -65,11 +63,19 @@ def test_the_term_is_clipped_at_c_reward_rms():
 
 def test_a_batch_with_zero_reward_and_zero_energy_stays_finite():
     batch = batch_and_model()
-    nobody = th.zeros_like(batch.alive)
-    batch = batch._replace(rewards=th.zeros_like(batch.rewards), alive=nobody)
+    # Every step alike and q = q_next: E = 0 everywhere (sigma_E at its floor) and rho_r = 0.
+    batch = batch._replace(
+        rewards=th.zeros_like(batch.rewards),
+        obs=batch.obs[:, :1].expand_as(batch.obs),
+        state=batch.state[:, :1].expand_as(batch.state),
+    )
     model = model_for("scaled", 2)
+    q = th.ones(batch.actions.shape, dtype=th.float64)
+    energy, term = surprise_term(model.policy, batch, q, q, BETA)
+    assert (energy == 0).all() and (term == 0).all()
     loss, stats = model._loss(batch)
-    assert th.isfinite(loss) and all(th.isfinite(v) for v in stats.values())
+    # oldest_head_min is NaN by design while every head holds the same snapshot.
+    assert th.isfinite(loss) and all(th.isfinite(v) for k, v in stats.items() if k != "oldest_head_min")
 
 
 def test_running_moments_weigh_the_first_batches_equally():
