@@ -202,13 +202,19 @@ class EpisodeReplayBuffer(ReplayBuffer):
         """
         self._in_progress = other._in_progress
 
+    def unfinished_steps(self) -> int:
+        """
+        :return: the steps of the episodes in progress, summed over the env copies
+        """
+        return 0 if self._in_progress is None else int(self._in_progress.t.sum())
+
     def drop_unfinished(self) -> int:
         """
         Forget the episodes in progress (their env was reset, or a step failed).
 
         :return: the steps they held, summed over the env copies
         """
-        steps = 0 if self._in_progress is None else int(self._in_progress.t.sum())
+        steps = self.unfinished_steps()
         self._in_progress = None
         return steps
 

@@ -12,6 +12,8 @@ import os
 import sys
 from collections.abc import Sequence
 
+import torch as th
+
 from sb3_emix.commands import (
     DEFAULT_PRESET,
     CLIError,
@@ -61,9 +63,11 @@ def _add_env_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--env-kwargs", help="JSON object of env keyword arguments, merged over the preset's")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument(
-        "--threads", type=int, default=1, help="torch threads (default 1: small networks run fastest on one)"
+        "--device", type=_device, default="cpu", help="torch device: cpu, cuda, cuda:N or auto (default cpu)"
+    )
+    parser.add_argument(
+        "--threads", type=_positive_int, default=1, help="torch threads (default 1: small networks run fastest on one)"
     )
 
 
@@ -80,6 +84,20 @@ def _integer_at_least(text: str, low: int, what: str) -> int:
 
 def _positive_int(text: str) -> int:
     return _integer_at_least(text, 1, "a positive integer")
+
+
+def _device(text: str) -> str:
+    # A device torch cannot parse, or CUDA where there is none, would otherwise surface mid-run
+    # (or, for "cuda" here, train on the CPU while the summary records "cuda").
+    if text == "auto":
+        return text
+    try:
+        device = th.device(text)
+    except RuntimeError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a torch device (cpu, cuda, cuda:N or auto)") from None
+    if device.type == "cuda" and not th.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"{text!r}: no CUDA device is available here; use --device cpu")
+    return text
 
 
 def _surprise_reading(text: str) -> str:
@@ -119,7 +137,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_env_options(train_parser)
     train_parser.add_argument("--timesteps", type=_positive_int, help="joint env steps (default: the preset's)")
-    train_parser.add_argument("--beta", type=float, help="energy (surprise) weight; 0 disables it")
+    train_parser.add_argument(
+        "--method",
+        choices=list(METHODS),
+        help="the paper's method, as settings over the preset's (the flags below override it; default EMIX)",
+    )
+    train_parser.add_argument(
+        "--beta", type=float, help="energy (surprise) weight; 0 disables it (default: the method's, EMIX 0.01)"
+    )
     # The readings compared in docs/algorithm.md, "Readings of the surprise term".
     train_parser.add_argument(
         "--surprise-update",
@@ -128,26 +153,33 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"reading of the surprise term (default: the preset's, else {model_settings({})['surprise_update']}); "
         "see docs/algorithm.md",
     )
-    train_parser.add_argument("--n-target-mixers", type=_positive_int, help="target mixers of the Maxmin target")
+    train_parser.add_argument(
+        "--n-target-mixers",
+        type=_positive_int,
+        help="target mixers of the Maxmin target (default: the method's, EMIX 2)",
+    )
     # From the registry, so a mixer added there is selectable here without touching the CLI.
-    train_parser.add_argument("--mixer", choices=list(MIXERS), help="mixing network")
+    train_parser.add_argument("--mixer", choices=list(MIXERS), help="mixing network (default: the method's, qmix)")
     train_parser.add_argument(
         "--n-envs", type=_positive_int, help="env copies stepped together (default: the preset's, else 1)"
     )
-    train_parser.add_argument("--num-cpus", type=int, default=0, help="worker processes for the copies (default 0)")
+    train_parser.add_argument(
+        "--num-cpus", type=_non_negative_int, default=0, help="worker processes for the copies (default 0)"
+    )
     _add_overlap_option(train_parser, "on for --device cpu with 2 or more cores, off otherwise")
     train_parser.add_argument(
         "--no-gif", action="store_true", help="do not record a greedy episode as policy_*.gif in the run folder"
     )
     train_parser.add_argument(
-        "--method",
-        choices=list(METHODS),
-        help="the paper's method, as settings over the preset's (the flags below override it; default EMIX)",
-    )
-    train_parser.add_argument(
         "--output", help="run folder (default runs/<method>_<preset>_seed<seed>, e.g. runs/qmix_simple_spread_seed0)"
     )
     train_parser.add_argument("--overwrite", action="store_true", help="replace the run already in the run folder")
+    train_parser.add_argument(
+        "--no-replay-buffer",
+        action="store_true",
+        help="do not keep replay_buffer.pkl in the run folder (it holds every stored episode: tens to hundreds of "
+        "MB); --resume then continues from the model alone, not exactly",
+    )
     train_parser.add_argument(
         "--resume",
         action="store_true",

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import importlib.util
+import io
 import json
 import os
 import re
@@ -18,6 +20,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.callbacks import ProgressBarCallback
 from stable_baselines3.common.logger import Logger, configure, make_output_format
 from stable_baselines3.common.utils import get_device, get_latest_run_id
 from stable_baselines3.common.vec_env import VecEnv
@@ -47,12 +50,15 @@ from sb3_emix.presets import (
 )
 from sb3_emix.record import RecordError, record
 from sb3_emix.run import (
+    FAILED_FILE,
+    REPLAY_BUFFER_FILE,
     SUMMARY_FILE,
+    UNTRAINED_FILE,
+    ReplacedRun,
     RunSummary,
     SaveRun,
     TimedEvalCallback,
     build_run,
-    clear_run_folder,
     env_module,
     is_run_folder,
     jsonable,
@@ -60,6 +66,7 @@ from sb3_emix.run import (
     merge_progress,
     model_settings,
 )
+from sb3_emix.utils import atomic_save
 from sb3_emix.vec_env import team_env_settings
 
 DEFAULT_PRESET = "simple_spread"
@@ -228,11 +235,28 @@ def _wandb_callback() -> Any:
 
 def train(args: argparse.Namespace) -> int:
     """
-    ``sb3-emix train``: evaluate, train, evaluate again and write the run folder.
+    ``sb3-emix train``: evaluate, train, evaluate again and write the run folder. With
+    ``--overwrite`` the earlier run stays (set aside) until the new one has a checkpoint, and comes
+    back if the new run fails or is interrupted before.
 
     :param args: parsed command line
     :return: exit status
     """
+    replaced = ReplacedRun()
+    try:
+        status = _train(args, replaced)
+    except BaseException:
+        replaced.restore()
+        raise
+    if status == 0:
+        replaced.discard()
+    else:
+        replaced.restore()
+    return status
+
+
+def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
+    """:func:`train`, the earlier run of ``--overwrite`` set aside into ``replaced``."""
     start = time.perf_counter()
     th.set_num_threads(args.threads)
     if args.overwrite and args.resume:
@@ -272,7 +296,7 @@ def train(args: argparse.Namespace) -> int:
         model.tensorboard_log = tensorboard_log
         print(f"Resumed {out_dir} at {model.num_timesteps:,} of {timesteps:,} steps")
     elif args.overwrite and is_run_folder(out_dir):
-        clear_run_folder(out_dir)
+        replaced.set_aside(out_dir)
     # Created only now: a run that fails on its env or settings leaves no empty folder behind.
     out_dir.mkdir(parents=True, exist_ok=True)
     tensorboard_folder = _tensorboard_folder(tensorboard_log, out_dir, args.resume)
@@ -282,21 +306,36 @@ def train(args: argparse.Namespace) -> int:
         wandb_run = _start_wandb(wandb, args.wandb_project, out_dir, tensorboard_folder, config)
     logger = _train_logger(out_dir, tensorboard_folder)
     model.set_logger(logger)
+    if tensorboard_folder is not None:
+        print(f"TensorBoard events in {tensorboard_folder} (tensorboard --logdir {tensorboard_log})")
 
-    # Seeding the resets makes the untrained and trained evaluations play the same episodes.
-    if earlier.summary is not None:
-        untrained = TeamEvaluation(
-            earlier.summary.untrained_return_mean,
-            earlier.summary.untrained_return_std,
-            earlier.summary.untrained_win_rate,
-            args.eval_episodes,
-        )
-    else:
-        untrained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
-    print(f"Untrained greedy {untrained.describe()}")
     eval_every = min(max(timesteps // 10, 1000), timesteps)
-    _learn_with_evaluations(model, run, args, out_dir, timesteps, eval_every, with_wandb=wandb is not None)
-    trained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
+    try:
+        # Seeding the resets makes the untrained and trained evaluations play the same episodes.
+        untrained = earlier.untrained
+        if untrained is None:
+            untrained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
+            _write_untrained(out_dir, untrained)
+        print(f"Untrained greedy {untrained.describe()}")
+        _learn_with_evaluations(model, run, args, out_dir, timesteps, eval_every, replaced, wandb is not None)
+        trained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
+    except KeyboardInterrupt:
+        if replaced.aside is not None:  # no checkpoint of the new run: the earlier one comes back
+            replaced.restore()
+            print(f"Interrupted before the first checkpoint: the earlier run is back in {out_dir}", file=sys.stderr)
+            model.env.close()
+            return 130
+        # The earlier segments' records go back in, so that a second --resume still has them.
+        logger.close()
+        merge_progress(earlier.progress, out_dir / "progress.csv")
+        merge_evaluations(earlier.evaluations, out_dir / "evaluations.npz")
+        return _interrupted(args, model, out_dir, timesteps, _last_checkpoint(out_dir))
+    except (ValueError, FloatingPointError) as error:  # the env's non-finite values, a non-finite loss
+        (out_dir / FAILED_FILE).write_text(f"Training stopped at step {model.num_timesteps}: {error}\n")
+        model.env.close()
+        raise CLIError(
+            f"training stopped at step {model.num_timesteps:,}: {error} ({out_dir} is marked failed: {FAILED_FILE})"
+        ) from error
     if model._n_updates == 0:
         first = max(model.batch_size, model.learning_starts)
         print(
@@ -306,7 +345,8 @@ def train(args: argparse.Namespace) -> int:
             "--learning-starts / --batch-size."
         )
     model.save(out_dir / "model.zip")
-    model.save_replay_buffer(out_dir / "replay_buffer.pkl")
+    if not args.no_replay_buffer:
+        model.save_replay_buffer(out_dir / REPLAY_BUFFER_FILE)
     logger.close()
     merge_progress(earlier.progress, out_dir / "progress.csv")
     merge_evaluations(earlier.evaluations, out_dir / "evaluations.npz")
@@ -334,6 +374,7 @@ def train(args: argparse.Namespace) -> int:
         trained_return_mean=trained.return_mean,
         trained_return_std=trained.return_std,
         n_updates=model._n_updates,
+        replay_ratio=round(model.replay_ratio, 3),
         untrained_win_rate=untrained.win_rate,
         trained_win_rate=trained.win_rate,
         wall_time_s=round(time.perf_counter() - start + (earlier.summary and earlier.summary.wall_time_s or 0), 2),
@@ -372,11 +413,34 @@ def train(args: argparse.Namespace) -> int:
 
 
 class _EarlierRun(NamedTuple):
-    """What ``--resume`` keeps of the run it continues: its summary, progress and evaluations."""
+    """
+    What ``--resume`` keeps of the run it continues, cut back to its checkpoint: its summary (a
+    finished run's), its untrained evaluation, progress and evaluations.
+    """
 
     summary: RunSummary | None = None
     progress: str | None = None
     evaluations: dict[str, np.ndarray] | None = None
+    untrained: TeamEvaluation | None = None
+
+
+def _write_untrained(out_dir: Path, untrained: TeamEvaluation) -> None:
+    """Keep the untrained evaluation in the run folder: a resumed run reports it, not a re-evaluation."""
+    text = json.dumps(dataclasses.asdict(untrained)) + "\n"
+    atomic_save(out_dir / UNTRAINED_FILE, lambda file: file.write(text.encode()), "json")
+
+
+def _progress_up_to(text: str, step: int) -> str:
+    """``progress.csv``'s rows up to joint step ``step`` (the checkpoint's): later ones were discarded."""
+    rows = list(csv.DictReader(io.StringIO(text)))
+    kept = [
+        row for row in rows if not row.get("time/total_timesteps") or int(float(row["time/total_timesteps"])) <= step
+    ]
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=list(rows[0]) if rows else [])
+    writer.writeheader()
+    writer.writerows(kept)
+    return out.getvalue()
 
 
 def _resume(args: argparse.Namespace, out_dir: Path, run: Any) -> tuple[EMIX, _EarlierRun]:
@@ -385,16 +449,34 @@ def _resume(args: argparse.Namespace, out_dir: Path, run: Any) -> tuple[EMIX, _E
         model = EMIX.load(out_dir / "model.zip", env=run.train_env, device=args.device)
     except ValueError as error:
         raise CLIError(f"--resume: {error}") from error
-    if not (out_dir / "replay_buffer.pkl").exists():
-        raise CLIError(f"--resume: {out_dir} has no replay_buffer.pkl: the run cannot continue exactly")
-    model.load_replay_buffer(out_dir / "replay_buffer.pkl")
+    if (out_dir / REPLAY_BUFFER_FILE).exists():
+        model.load_replay_buffer(out_dir / REPLAY_BUFFER_FILE)
+    else:
+        print(
+            f"--resume: {out_dir} has no {REPLAY_BUFFER_FILE} (trained with --no-replay-buffer?): continuing from "
+            "the model alone with an empty replay buffer, so the run will not be the one an uninterrupted run gives"
+        )
     summary = RunSummary.read(out_dir) if (out_dir / SUMMARY_FILE).exists() else None
-    progress = (out_dir / "progress.csv").read_text() if (out_dir / "progress.csv").exists() else None
+    # What the run recorded up to its checkpoint, not what it did after it (an interrupted run
+    # went on past its last checkpoint; those steps are taken again).
+    step = model.num_timesteps
+    progress = None
+    if (out_dir / "progress.csv").exists():
+        progress = _progress_up_to((out_dir / "progress.csv").read_text(), step)
     evaluations = None
     if (out_dir / "evaluations.npz").exists():
         evaluations = dict(np.load(out_dir / "evaluations.npz"))
+        kept = evaluations["timesteps"] <= step
+        evaluations = {key: value[kept] if len(value) == len(kept) else value for key, value in evaluations.items()}
         (out_dir / "evaluations.npz").unlink()  # EvalCallback writes the new ones afresh
-    return model, _EarlierRun(summary, progress, evaluations)
+    untrained = None
+    if (out_dir / UNTRAINED_FILE).exists():
+        untrained = TeamEvaluation(**json.loads((out_dir / UNTRAINED_FILE).read_text()))
+    elif summary is not None:
+        untrained = TeamEvaluation(
+            summary.untrained_return_mean, summary.untrained_return_std, summary.untrained_win_rate, args.eval_episodes
+        )
+    return model, _EarlierRun(summary, progress, evaluations, untrained)
 
 
 def _start_wandb(wandb: ModuleType, project: str, out_dir: Path, tensorboard_folder: str, config: dict) -> Any:
@@ -406,8 +488,49 @@ def _start_wandb(wandb: ModuleType, project: str, out_dir: Path, tensorboard_fol
     return wandb.init(project=project, name=out_dir.name, dir=str(out_dir), config=config, sync_tensorboard=True)
 
 
+def _last_checkpoint(out_dir: Path) -> int | None:
+    """The step of the run folder's checkpoint (its ``model.zip``), or ``None`` without one."""
+    if not (out_dir / "model.zip").exists():
+        return None
+    try:
+        return EMIX.load(out_dir / "model.zip", device="cpu").num_timesteps
+    except (OSError, ValueError):
+        return None
+
+
+def _interrupted(args: argparse.Namespace, model: EMIX, out_dir: Path, timesteps: int, checkpoint: int | None) -> int:
+    """
+    The one line of a Ctrl-C during ``train``: where the run stopped, its last checkpoint, and
+    how to go on.
+
+    :param args: the parsed command line
+    :param model: the model being trained
+    :param out_dir: the run folder
+    :param timesteps: the run's budget
+    :param checkpoint: the step of the folder's checkpoint (``None``: none yet)
+    :return: 130, the shell's status for an interrupt (128 + SIGINT)
+    """
+    model.env.close()
+    argv = [a for a in (sys.argv[1:] if args.argv is None else args.argv) if a not in ("--overwrite", "--resume")]
+    if checkpoint is None:
+        where = "no checkpoint yet (the first comes with the first evaluation); start again with: sb3-emix "
+        where += shlex.join(argv)
+    else:
+        where = f"its checkpoint of step {checkpoint:,} is in {out_dir}; continue with: sb3-emix "
+        where += shlex.join([*argv, "--resume"])
+    print(f"Interrupted at {model.num_timesteps:,} of {timesteps:,} steps: {where}", file=sys.stderr)
+    return 130
+
+
 def _learn_with_evaluations(
-    model: EMIX, run: Any, args: argparse.Namespace, out_dir: Path, timesteps: int, eval_every: int, with_wandb: bool
+    model: EMIX,
+    run: Any,
+    args: argparse.Namespace,
+    out_dir: Path,
+    timesteps: int,
+    eval_every: int,
+    replaced: ReplacedRun,
+    with_wandb: bool,
 ) -> None:
     """``learn`` up to ``timesteps``, evaluating every ``eval_every`` steps and saving the run then."""
     # eval_freq counts callback calls, one per step of all n_envs copies.
@@ -418,21 +541,27 @@ def _learn_with_evaluations(
         log_path=str(out_dir),
         deterministic=True,
         verbose=0,
-        callback_after_eval=SaveRun(out_dir),
+        callback_after_eval=SaveRun(out_dir, keep_replay_buffer=not args.no_replay_buffer, replaced=replaced),
     )
     # A resumed run evaluates on the same grid of steps as before (EvalCallback counts its calls).
     eval_callback.n_calls = model.num_timesteps // run.train_env.num_envs
-    with warnings.catch_warnings():
-        # SB3's progress bar is tqdm.rich, which warns on every run that it is experimental.
-        warnings.filterwarnings("ignore", message="rich is experimental")
-        model.learn(
-            max(0, timesteps - model.num_timesteps),
-            callback=[eval_callback, _wandb_callback()] if with_wandb else eval_callback,
-            log_interval=args.log_interval,
-            tb_log_name=out_dir.name,
-            progress_bar=True,
-            reset_num_timesteps=not args.resume,
-        )
+    # SB3's own, made here so that an interrupted run closes it: SB3 closes it only at a normal
+    # end, and a rich bar left open prints a traceback as Python exits.
+    progress = ProgressBarCallback()
+    try:
+        with warnings.catch_warnings():
+            # SB3's progress bar is tqdm.rich, which warns on every run that it is experimental.
+            warnings.filterwarnings("ignore", message="rich is experimental")
+            model.learn(
+                max(0, timesteps - model.num_timesteps),
+                callback=[eval_callback, progress, *([_wandb_callback()] if with_wandb else [])],
+                log_interval=args.log_interval,
+                tb_log_name=out_dir.name,
+                reset_num_timesteps=not args.resume,
+            )
+    finally:
+        if getattr(progress, "pbar", None) is not None:
+            progress.pbar.close()
 
 
 def _recording_env(spec: str, env_kwargs: dict[str, Any]) -> Any:

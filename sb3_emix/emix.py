@@ -31,6 +31,7 @@ from sb3_emix.buffers import EpisodeBatch, EpisodeReplayBuffer
 from sb3_emix.learner import OverlapLearning, check_device
 from sb3_emix.loss import LossSettings, emix_loss, gradient_step, mean_statistics
 from sb3_emix.policies import EMIXPolicy
+from sb3_emix.safe_load import plain_record
 from sb3_emix.save_util import CheckpointMixin
 from sb3_emix.utils import atomic_save, deferred_interrupt, derived_seed, reuse_freed_memory
 from sb3_emix.vec_env import as_team_vec_env, check_team_observation, team_env_settings
@@ -220,6 +221,7 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         self._last_rnn_states: tuple[th.Tensor, th.Tensor] | None = None
         # The learner process and the acting copy of the agent, once learn() ran with overlap_learning.
         self._overlap: OverlapLearning | None = None
+        self._pending_steps = 0
 
     @property
     def n_target_mixers(self) -> int:
@@ -401,8 +403,8 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         agent = self._acting_agent().for_acting(env.num_envs)
         n_steps = n_episodes = 0
         # Steps counted in num_timesteps but not yet in the buffer's episodes in progress (this
-        # step's, between the count and the record).
-        pending = 0
+        # step's, between the count and the record); an attribute, as save() reads it too.
+        self._pending_steps = 0
         try:
             callback.on_rollout_start()
             while should_collect_more_steps(train_freq, n_steps, n_episodes):
@@ -413,7 +415,7 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
                 actions = actions_th.cpu().numpy()
                 new_obs, rewards, dones, infos = env.step(actions)
                 self.num_timesteps += env.num_envs
-                pending = env.num_envs
+                self._pending_steps = env.num_envs
                 n_steps += 1
 
                 callback.update_locals(locals())
@@ -423,7 +425,7 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
                 self._update_info_buffer(infos, dones)
                 with deferred_interrupt():
                     replay_buffer.add(self._last_obs, new_obs, actions, rewards, dones, infos)
-                    pending = 0
+                    self._pending_steps = 0
                     prev = actions_th
                     if dones.any():
                         hidden, prev = self.policy.reset_states(hidden, prev, dones)
@@ -444,7 +446,8 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
             # mid-step): the next learn() resets it, and the half episodes, which never reached
             # the samples, are dropped with their steps, so that num_timesteps counts only steps
             # of episodes that reached the buffer or go on.
-            self.num_timesteps -= replay_buffer.drop_unfinished() + pending
+            self.num_timesteps -= replay_buffer.drop_unfinished() + self._pending_steps
+            self._pending_steps = 0
             self._last_obs = None
             self._last_rnn_states = None
             raise
@@ -547,6 +550,7 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
             "_last_episode_starts",
             "_last_original_obs",
             "_overlap",
+            "_pending_steps",
         ]
 
     @_learner_synced(take_optimizer=True)
@@ -592,7 +596,17 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         :param exclude: attributes not to save, in addition to the defaults
         :param include: attributes to save even if excluded by default
         """
-        if isinstance(path, io.BufferedIOBase):
-            super().save(path, exclude, include)
-        else:
-            atomic_save(path, lambda file: super(EMIX, self).save(file, exclude, include), "zip")
+        # What SB3 pickles, also as plain JSON: a safe load rebuilds it from there (sb3_emix.safe_load).
+        self._plain_record = plain_record(self)
+        # Saved from a callback inside learn(), the model counts steps whose episodes are not in the
+        # buffer yet (the step in progress, the episodes in progress), which a load does not restore:
+        # the file counts only the steps of stored episodes, as an interrupt leaves the model.
+        unstored = self._pending_steps + (0 if self.replay_buffer is None else self.replay_buffer.unfinished_steps())
+        self.num_timesteps -= unstored
+        try:
+            if isinstance(path, io.BufferedIOBase):
+                super().save(path, exclude, include)
+            else:
+                atomic_save(path, lambda file: super(EMIX, self).save(file, exclude, include), "zip")
+        finally:
+            self.num_timesteps += unstored

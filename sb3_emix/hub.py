@@ -201,6 +201,31 @@ def _usage(summary: RunSummary, repo_id: str) -> str:
     )
 
 
+def _is_network_error(error: BaseException) -> bool:
+    """
+    Whether ``error`` (or one it was raised from) is a failure to reach the Hub, not a refusal by it.
+
+    :param error: what a Hub call raised
+    :return: the answer
+    """
+    seen: BaseException | None = error
+    while seen is not None:
+        name = type(seen).__name__
+        if isinstance(seen, ConnectionError | TimeoutError) or any(
+            k in name for k in ("Connect", "Timeout", "Offline")
+        ):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def _hyperparameters_table(summary: RunSummary) -> str:
+    """Every model setting of the run as a Markdown table (RL Zoo's cards list their hyperparameters)."""
+    settings = summary.settings.get("model_settings") or summary.settings.get("model_kwargs") or {}
+    rows = [f"| `{key}` | `{value}` |" for key, value in settings.items()]
+    return "\n".join(["| setting | value |", "| --- | --- |", *rows])
+
+
 def model_card(summary: RunSummary, repo_id: str, files: list[str]) -> str:
     """
     The model card (``README.md``): YAML metadata the Hub reads, then the run for people.
@@ -256,6 +281,7 @@ def model_card(summary: RunSummary, repo_id: str, files: list[str]) -> str:
     ]
     if CURVE_FILE in files:
         body += [f"![Learning curve]({CURVE_FILE})", ""]
+    body += ["## Hyperparameters", "", _hyperparameters_table(summary), ""]
     body += [
         "## Usage",
         "",
@@ -353,9 +379,13 @@ def push_to_hub(
                 delete_patterns=[GIF_PATTERN],
             )
         except Exception as error:  # HTTP, auth and connection errors: requests' or httpx's, by version
+            hint = (
+                "the Hub could not be reached: check the network connection (or HF_HUB_OFFLINE)"
+                if _is_network_error(error)
+                else "a token with write access: hf auth login, or HF_TOKEN"
+            )
             raise HubError(
-                f"cannot push to {repo_id}: {type(error).__name__}: {' '.join(str(error).split())[:300]} "
-                "(a token with write access: hf auth login, or HF_TOKEN)"
+                f"cannot push to {repo_id}: {type(error).__name__}: {' '.join(str(error).split())[:300]} ({hint})"
             ) from error
     return str(url)
 
@@ -378,11 +408,13 @@ def load_from_hub(
         :func:`~sb3_emix.evaluation.evaluate_team` take a team VecEnv built from the repo's
         ``preset.json``)
     :param device: torch device
-    :param kwargs: further keyword arguments of :meth:`EMIX.load`
+    :param kwargs: further keyword arguments of :meth:`EMIX.load` (it loads with ``safe=True``:
+        nothing in the download is unpickled)
     :return: the model
     """
     hub = _huggingface_hub()
     path = hub.hf_hub_download(
         repo_id=repo_id, filename=filename, revision=revision, library_name="sb3_emix", library_version=__version__
     )
-    return EMIX.load(path, env=env, device=device, **kwargs)
+    # Never unpickle a download: its pickled entries could run code (sb3_emix.safe_load).
+    return EMIX.load(path, env=env, device=device, safe=True, **kwargs)

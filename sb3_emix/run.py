@@ -145,6 +145,8 @@ class RunSummary:
     :param trained_return_mean: greedy team return after training
     :param trained_return_std: its standard deviation
     :param n_updates: gradient steps taken
+    :param replay_ratio: real transitions sampled for gradient steps per joint env step collected
+        (:attr:`~sb3_emix.EMIX.replay_ratio`; ``None`` in summaries written before it was recorded)
     :param untrained_return_mean: greedy team return before training (``None`` where not
         evaluated, as in tune's trials)
     :param untrained_return_std: its standard deviation
@@ -168,6 +170,7 @@ class RunSummary:
     trained_return_mean: float
     trained_return_std: float
     n_updates: int
+    replay_ratio: float | None = None
     untrained_return_mean: float | None = None
     untrained_return_std: float | None = None
     untrained_win_rate: float | None = None
@@ -224,7 +227,20 @@ class RunSummary:
 
 
 # The files a run folder holds besides summary.json, removed by --overwrite with the old GIFs.
-RUN_FILES = ("model.zip", "replay_buffer.pkl", "progress.csv", "evaluations.npz", "learning_curve.png")
+REPLAY_BUFFER_FILE = "replay_buffer.pkl"
+# Written into a run folder whose training failed (what failed), so it does not pass for a run.
+FAILED_FILE = "FAILED.txt"
+# The untrained evaluation, kept from the start so that a resumed run reports it.
+UNTRAINED_FILE = "untrained.json"
+RUN_FILES = (
+    FAILED_FILE,
+    UNTRAINED_FILE,
+    "model.zip",
+    REPLAY_BUFFER_FILE,
+    "progress.csv",
+    "evaluations.npz",
+    "learning_curve.png",
+)
 # What --wandb-project writes into the run folder: W&B's run and the TensorBoard events it syncs.
 RUN_LOG_FOLDERS = ("wandb", "tensorboard")
 
@@ -239,19 +255,68 @@ def is_run_folder(folder: Path) -> bool:
     return (folder / SUMMARY_FILE).exists() or (folder / "model.zip").exists()
 
 
+def run_paths(folder: Path) -> list[Path]:
+    """
+    The files and folders of the run in ``folder``: its files, the GIFs of its episodes and its
+    W&B and TensorBoard logs.
+
+    :param folder: a run folder
+    :return: those that exist
+    """
+    names = (*RUN_FILES, SUMMARY_FILE, *RUN_LOG_FOLDERS)
+    return [folder / name for name in names if (folder / name).exists()] + sorted(folder.glob("policy_episode*"))
+
+
 def clear_run_folder(folder: Path) -> None:
     """
-    Remove a run's files from ``folder`` (``--overwrite``), the GIFs of its episodes and its
-    W&B and TensorBoard logs included.
+    Remove a run's files from ``folder`` (:func:`run_paths`).
 
     :param folder: a run folder
     """
-    for name in (*RUN_FILES, SUMMARY_FILE):
-        (folder / name).unlink(missing_ok=True)
-    for name in RUN_LOG_FOLDERS:
-        shutil.rmtree(folder / name, ignore_errors=True)
-    for gif in folder.glob("policy_episode*"):
-        gif.unlink()
+    for path in run_paths(folder):
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+
+
+class ReplacedRun:
+    """
+    ``--overwrite``'s promise: the earlier run is set aside beside its folder (``.<name>.replaced``)
+    until the new run has written its first checkpoint, and put back if the new run ends before.
+    """
+
+    def __init__(self) -> None:
+        self.folder: Path | None = None
+        self.aside: Path | None = None
+
+    def set_aside(self, folder: Path) -> None:
+        """
+        Move the run in ``folder`` aside.
+
+        :param folder: the run folder
+        """
+        self.folder, self.aside = folder, folder.with_name(f".{folder.name}.replaced")
+        shutil.rmtree(self.aside, ignore_errors=True)
+        self.aside.mkdir()
+        for path in run_paths(folder):
+            path.rename(self.aside / path.name)
+
+    def discard(self) -> None:
+        """Remove the earlier run: the new one has a checkpoint."""
+        if self.aside is not None:
+            shutil.rmtree(self.aside, ignore_errors=True)
+            self.aside = None
+
+    def restore(self) -> None:
+        """Put the earlier run back in place of what the new one wrote (nothing set aside: nothing to do)."""
+        if self.aside is None or self.folder is None:
+            return
+        clear_run_folder(self.folder)
+        for path in self.aside.iterdir():
+            path.rename(self.folder / path.name)
+        self.aside.rmdir()
+        self.aside = None
 
 
 class SaveRun(BaseCallback):
@@ -260,15 +325,20 @@ class SaveRun(BaseCallback):
     so that ``sb3-emix train --resume`` continues a run that was stopped or killed.
 
     :param folder: the run folder
+    :param keep_replay_buffer: also save the replay buffer (``--resume`` is then exact)
+    :param replaced: the run ``--overwrite`` set aside, removed once this run has a checkpoint
     """
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path, keep_replay_buffer: bool = True, replaced: ReplacedRun | None = None) -> None:
         super().__init__()
-        self.folder = folder
+        self.folder, self.keep_replay_buffer, self.replaced = folder, keep_replay_buffer, replaced
 
     def _on_step(self) -> bool:
         self.model.save(self.folder / "model.zip")
-        self.model.save_replay_buffer(self.folder / "replay_buffer.pkl")
+        if self.keep_replay_buffer:
+            self.model.save_replay_buffer(self.folder / REPLAY_BUFFER_FILE)
+        if self.replaced is not None:
+            self.replaced.discard()
         return True
 
 

@@ -17,6 +17,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_emix.safe_load import safe_custom_objects
 from sb3_emix.surprise import REMOVED_SURPRISE_UPDATES, removed_reading_message
 from sb3_emix.utils import atomic_save
 from sb3_emix.vec_env import TEAM_SETTINGS, as_team_vec_env, describe_team_space
@@ -162,6 +163,7 @@ class CheckpointMixin:
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
+        safe: bool = False,
         **kwargs: Any,
     ) -> SelfAlgorithm:
         """
@@ -179,9 +181,15 @@ class CheckpointMixin:
         :param custom_objects: objects to replace on load (see SB3's ``load``)
         :param print_system_info: print the saving and loading systems' info
         :param force_reset: reset the env before the next ``learn``
+        :param safe: unpickle nothing: rebuild SB3's pickled entries from the plain record EMIX's
+            ``save`` writes beside them, and refuse a file with any other (use it for a model
+            from someone you do not know; :mod:`sb3_emix.safe_load`)
         :param kwargs: attributes to set on the loaded model
         :return: the model
         """
+        if safe:
+            # Before anything reads the file: read_saved_data would unpickle what is not replaced.
+            custom_objects = {**safe_custom_objects(path), **(custom_objects or {})}
         data = read_saved_data(path, custom_objects)
         check_reading_supported(data, path)
         check_structure_unchanged(data, kwargs, path)

@@ -6,8 +6,10 @@ import io
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -335,6 +337,7 @@ def test_train_with_overlap_learning_takes_its_steps_in_the_learner_process(tmp_
     assert main([*argv, "--batch-size", "8", "--overlap-learning", "--output", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["settings"]["model_settings"]["overlap_learning"] is True and summary["n_updates"] > 0
+    assert summary["replay_ratio"] > 0
     assert EMIX.load(tmp_path / "model.zip").overlap_learning is True
 
 
@@ -408,6 +411,17 @@ def test_train_resume_continues_the_run_from_its_model_and_buffer(tmp_path, caps
         if r.get("time/total_timesteps")
     ]
     assert steps == sorted(steps) and steps[0] <= 40 < steps[-1]
+
+
+def test_without_a_replay_buffer_file_resume_continues_from_the_model_and_says_so(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert _quick_train(tmp_path, "--output", str(run), "--no-replay-buffer") == 0
+    assert (run / "model.zip").exists() and not (run / "replay_buffer.pkl").exists()
+    capsys.readouterr()
+    assert _quick_train(tmp_path, "--output", str(run), "--resume", "--timesteps", "80", "--no-replay-buffer") == 0
+    out = capsys.readouterr().out
+    assert "has no replay_buffer.pkl" in out and "continuing from the model alone" in out
+    assert EMIX.load(run / "model.zip").num_timesteps == 80 and not (run / "replay_buffer.pkl").exists()
 
 
 def test_train_logs_to_tensorboard_in_a_folder_named_after_the_run_and_resumes_there(tmp_path):
@@ -484,3 +498,107 @@ def test_an_integer_flag_that_is_not_one_says_what_it_must_be(capsys, value):
         main(["train", "--timesteps", value])
     err = capsys.readouterr().err
     assert f"argument --timesteps: must be a positive integer, got '{value}'" in err and "_positive_int" not in err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["train", "--threads", "0"], "argument --threads: must be a positive integer, got '0'"),
+        (["evaluate", "model.zip", "--threads", "-2"], "argument --threads: must be a positive integer, got '-2'"),
+        (["tune", "--threads", "0"], "argument --threads: must be a positive integer, got '0'"),
+        (["train", "--device", "gpu0"], "argument --device: 'gpu0' is not a torch device"),
+        (["train", "--num-cpus", "-1"], "argument --num-cpus: must be 0 or more, got '-1'"),
+    ],
+)
+def test_bad_threads_devices_and_worker_counts_are_refused_before_anything_runs(capsys, argv, message):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_cuda_without_cuda_is_refused_rather_than_recorded_untruthfully(capsys, monkeypatch):
+    # SB3 would train on the CPU while summary.json recorded "cuda".
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--device", "cuda"])
+    assert exit_info.value.code == 2 and "no CUDA device is available here" in capsys.readouterr().err
+
+
+def test_ctrl_c_ends_train_with_one_line_naming_the_checkpoint_and_status_130(tmp_path):
+    run = tmp_path / "run"
+    argv = [sys.executable, "-m", "sb3_emix.cli", "train", "--preset", "climbing", "--timesteps", "20000"]
+    argv += ["--eval-episodes", "1", "--no-overlap-learning", "--no-gif", "--output", str(run)]
+    # As a terminal sends it: to a process with Python's own SIGINT handler (not a background job's SIG_IGN).
+    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not (run / "model.zip").exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)  # the first checkpoint, at the first evaluation
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=300)
+    assert process.returncode == 130, err
+    (line,) = err.strip().splitlines()
+    assert line.startswith("Interrupted at ") and "of 20,000 steps: its checkpoint of step" in line
+    assert line.endswith(f"--output {run} --resume") and "Traceback" not in err and "Exception ignored" not in err
+
+
+@pytest.mark.parametrize("failure", [KeyboardInterrupt, RuntimeError])
+def test_overwrite_keeps_the_earlier_run_until_the_new_one_has_a_checkpoint(tmp_path, monkeypatch, failure):
+    run = tmp_path / "run"
+    assert _quick_train(tmp_path, "--output", str(run)) == 0
+    before = {path.name: path.read_bytes() for path in run.iterdir() if path.is_file()}
+
+    def dies_before_its_first_checkpoint(*args, **kwargs):
+        assert not (run / "model.zip").exists()  # set aside while the new run goes on
+        raise failure("the new run ends here")
+
+    monkeypatch.setattr(commands, "_learn_with_evaluations", dies_before_its_first_checkpoint)
+    if failure is KeyboardInterrupt:
+        assert _quick_train(tmp_path, "--output", str(run), "--overwrite", "--seed", "1") == 130
+    else:
+        with pytest.raises(RuntimeError):
+            _quick_train(tmp_path, "--output", str(run), "--overwrite", "--seed", "1")
+    assert {path.name: path.read_bytes() for path in run.iterdir() if path.is_file()} == before
+    assert not (tmp_path / ".run.replaced").exists()
+    monkeypatch.undo()
+    assert _quick_train(tmp_path, "--output", str(run), "--overwrite", "--seed", "1") == 0
+    assert json.loads((run / "summary.json").read_text())["seed"] == 1 and not (tmp_path / ".run.replaced").exists()
+
+
+def test_a_non_finite_reward_from_the_cli_gets_one_line_and_the_folder_is_marked_failed(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(Path(__file__).parent)  # toy_env importable from the working directory
+    run = tmp_path / "run"
+    argv = ["train", "--env", "toy_env:ToyEnv", "--env-kwargs", '{"bad_reward_at": 3}', "--timesteps", "60"]
+    assert main([*argv, "--eval-episodes", "1", "--no-overlap-learning", "--no-gif", "--output", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Agent 'agent_0' got a non-finite reward inf at step 3" in err
+    assert "marked failed" in err
+    assert (run / "FAILED.txt").exists() and not (run / "model.zip").exists() and not (run / "summary.json").exists()
+
+
+def test_a_run_resumed_after_an_interrupt_reports_what_it_recorded_up_to_its_checkpoint(tmp_path, monkeypatch):
+    argv = ["--timesteps", "4000", "--seed", "3"]
+    assert _quick_train(tmp_path, "--output", str(tmp_path / "whole"), *argv) == 0
+    on_step = EMIX._on_step
+
+    def interrupted(self):  # a Ctrl-C between the checkpoints of steps 2,000 and 3,000
+        on_step(self)
+        if self.num_timesteps == 2500:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(EMIX, "_on_step", interrupted)
+    run = tmp_path / "run"
+    assert _quick_train(tmp_path, "--output", str(run), *argv) == 130
+    monkeypatch.undo()
+    assert _quick_train(tmp_path, "--output", str(run), *argv, "--resume") == 0
+    whole, resumed = (json.loads((tmp_path / name / "summary.json").read_text()) for name in ("whole", "run"))
+    # The untrained evaluation is the one the run made, not a re-evaluation of the checkpoint.
+    for key in ("untrained_return_mean", "untrained_return_std", "untrained_win_rate"):
+        assert resumed[key] == whole[key]
+    # Nothing past the checkpoint survives: the evaluations and the log rows are each on one grid.
+    steps = [np.load(tmp_path / name / "evaluations.npz")["timesteps"].tolist() for name in ("whole", "run")]
+    assert steps[0] == steps[1] == [1000, 2000, 3000, 4000]
+    logged = [
+        [int(r["time/total_timesteps"]) for r in csv.DictReader((tmp_path / name / "progress.csv").open())]
+        for name in ("whole", "run")
+    ]
+    assert logged[0] == logged[1] and logged[1][-1] == 4000

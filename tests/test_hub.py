@@ -147,6 +147,9 @@ def test_the_model_card_has_the_metadata_the_hub_reads(run_dir, capsys):
     parsed = hub.ModelCard(card).data
     assert parsed.eval_results[0].metric_value == mean_reward and parsed.library_name == "stable-baselines3"
     assert summary.command in card and f"![A greedy episode]({summary.gif})" in card
+    # RL Zoo's cards list the hyperparameters: every model setting, one row each.
+    assert "## Hyperparameters" in card and "| `target_update_interval` | `200` |" in card
+    assert all(f"| `{key}` |" in card for key in summary.settings["model_settings"])
     assert f'load_from_hub("{REPO}")' in card
 
 
@@ -246,4 +249,5 @@ def test_a_hub_that_cannot_be_reached_fails_in_one_line(run_dir, monkeypatch, ca
     monkeypatch.setenv("HF_TOKEN", "hf_not_a_token")
     assert main(["push", str(run_dir), "--repo-id", REPO]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith(f"sb3-emix: error: cannot push to {REPO}:") and "HF_TOKEN" in err
+    assert err.count("\n") == 1 and err.startswith(f"sb3-emix: error: cannot push to {REPO}:")
+    assert "the Hub could not be reached: check the network connection" in err and "token" not in err.split("(")[-1]
