@@ -528,8 +528,15 @@ def test_ctrl_c_ends_train_with_one_line_naming_the_checkpoint_and_status_130(tm
     run = tmp_path / "run"
     argv = [sys.executable, "-m", "sb3_emix.cli", "train", "--preset", "climbing", "--timesteps", "20000"]
     argv += ["--eval-episodes", "1", "--no-overlap-learning", "--no-gif", "--output", str(run)]
-    # As a terminal sends it: to a process with Python's own SIGINT handler (not a background job's SIG_IGN).
-    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    # As a terminal sends it: to a process with Python's own SIGINT handler. Under a background job
+    # (CI runs its jobs with `&`) SIGINT is inherited ignored, and Python then installs none.
+    def default_sigint() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    process = subprocess.Popen(
+        argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint
+    )
     deadline = time.monotonic() + 300
     while not (run / "model.zip").exists() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)  # the first checkpoint, at the first evaluation
