@@ -183,7 +183,7 @@ class LearningCurveCallback(BaseCallback):
         # EMIX.train records train/<diagnostic> (the mean over its gradient steps) in the
         # logger; the update counter tells a fresh value from one already read. learn() is
         # called with log_interval=None so the logger is never dumped, which would clear it.
-        n_updates = self.model._n_updates
+        n_updates = self.model.n_updates
         if n_updates > self._seen_updates:
             for key, values in self._diagnostics.items():
                 value = self.model.logger.name_to_value.pop(f"train/{key}", None)
@@ -215,7 +215,7 @@ class LearningCurveCallback(BaseCallback):
         if self.num_timesteps == 0:
             self._evaluate()  # the untrained policy, at step 0
         else:
-            self._seen_updates = self.model._n_updates  # a resumed segment: nothing new yet
+            self._seen_updates = self.model.n_updates  # a resumed segment: nothing new yet
             self._schedule_next()
 
     def _on_rollout_start(self) -> None:
@@ -268,9 +268,9 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     """
     Train one method on one task and write its learning curve CSV (the worker of :func:`run_all`).
 
-    With ``spec.checkpoint_every`` the run goes in segments of that many steps, each starting
-    from freshly reset envs seeded from the seed and the segment; after each it saves a
-    checkpoint, and a run that finds one resumes from it. Both ways compute the same.
+    With ``spec.checkpoint_every`` the run goes in segments of that many steps; after each, the
+    episodes in progress end (:meth:`EMIX.restart_episodes`) and a checkpoint is saved, and a run
+    that finds one resumes from it. Both ways compute the same.
 
     :param spec: the run
     :return: the final row of the run's CSV
@@ -306,18 +306,18 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
             flush=True,
         )
 
+    if model.num_timesteps:
+        model.restart_episodes()  # the env reset as the uninterrupted run's was at this step
     for end in _segment_ends(spec):
         if model.num_timesteps >= end:
             continue
-        if spec.checkpoint_every:
-            # Each segment starts from reset envs, resumed or not, so that both compute the same.
-            model._last_obs, model._last_rnn_states = None, None
-            env.seed(int(np.random.SeedSequence([spec.seed, model.num_timesteps]).generate_state(1)[0]))
         callback = LearningCurveCallback(
             eval_env, spec.eval_every, spec.eval_episodes, spec.seed + EVAL_SEED_OFFSET, end, on_row
         )
         model.learn(end - model.num_timesteps, callback=callback, log_interval=None, reset_num_timesteps=False)
         if spec.checkpoint_every and end < spec.timesteps:
+            # The episodes in progress end here, resumed or not, so that both compute the same.
+            model.restart_episodes()
             _save_checkpoint(model, spec, rows, elapsed + time.perf_counter() - start)
     model.env.close()
     eval_env.close()

@@ -2,8 +2,8 @@
 
 Without them a negative learning rate, say, surfaces as torch's "Invalid learning rate: -1.0"
 from inside RMSprop, and an epsilon above 1 never surfaces at all. ``learning_starts`` and
-``batch_size`` count episodes, unlike DQN's steps, so ``learn`` also warns when its budget
-cannot reach the first gradient step.
+``batch_size`` count episodes, unlike DQN's steps, so ``learn`` also warns (once) when it cannot
+reach the first gradient step.
 """
 
 from __future__ import annotations
@@ -118,38 +118,53 @@ def check_exploration_arguments(
     )
 
 
-def warn_if_budget_cannot_train(model: OffPolicyAlgorithm, budget: int, length: float | None) -> bool:
+class NoGradientStepWarning(UserWarning):
+    """``learn`` takes (or took) no gradient step: the replay buffer cannot reach the first batch."""
+
+
+def no_gradient_step_message(
+    model: OffPolicyAlgorithm, budget: int | None = None, length: float | None = None, who: str = "learn()"
+) -> str:
     """
-    Warn (for the caller of ``learn``) when ``budget`` joint steps cannot fill the replay buffer
-    up to the first gradient step: a DQN user's ``learning_starts=1000`` would wait 25k steps
-    on 25-step episodes.
+    The one message of a run without gradient steps: what the first one needs, what the buffer
+    holds, and what to change. ``learning_starts`` and ``batch_size`` count episodes (unlike DQN's
+    steps): a DQN user's ``learning_starts=1000`` would wait 25k steps on 25-step episodes.
 
     :param model: the algorithm (its ``batch_size``, ``learning_starts`` and replay buffer)
-    :param budget: joint steps this ``learn`` call will collect
-    :param length: joint steps per episode, if known
-    :return: whether it warned
+    :param budget: the joint steps a ``learn`` call is about to collect (``None``: it took them)
+    :param length: joint steps per episode, where known (with ``budget``: the steps it would take)
+    :param who: what took no gradient step, without ``budget`` (the command line: its run)
+    :return: the message
     """
     first = max(model.batch_size, model.learning_starts)
-    missing = first - model.replay_buffer.size()
-    if missing <= 0 or model.gradient_steps == 0:
-        return False
-    # Every episode takes at least one step of one copy, so without a length budget >= missing may do.
-    estimate = budget if length is None else int(budget // length)
-    if estimate >= missing:
-        return False
-    if length is None:
-        made, advice, certainty = f"at most {estimate} episodes", "", "will"
+    held = model.replay_buffer.size()
+    if budget is None:
+        start, advice = f"{who} took no gradient step:", ""
     else:
-        made = f"about {estimate} episodes of {length:g} steps"
-        advice = f" Raise total_timesteps to at least {math.ceil(missing * length)}, or lower them."
-        certainty = "will likely"
-    warnings.warn(
-        f"learn({budget}) {certainty} take no gradient step: the first needs {first} episodes in the replay "
-        f"buffer (max(batch_size={model.batch_size}, learning_starts={model.learning_starts}); it holds "
-        f"{model.replay_buffer.size()}), and {budget} joint steps make {made}. learning_starts and batch_size "
-        f"count episodes, not steps (unlike DQN).{advice}",
-        stacklevel=3,
+        made = f"about {int(budget // length)} episodes of {length:g} steps" if length else "too few episodes"
+        start = f"learn({budget}) will likely take no gradient step: {budget} joint steps make {made}, and"
+        advice = f" Raise total_timesteps to at least {math.ceil((first - held) * length)}, or" if length else ""
+    return (
+        f"{start} the first one needs {first} episodes in the replay buffer (max(batch_size="
+        f"{model.batch_size}, learning_starts={model.learning_starts}), which count episodes, not steps as "
+        f"in DQN; it holds {held}).{advice or ' Train for longer, or'} lower learning_starts or batch_size."
     )
+
+
+def warn_if_budget_cannot_train(model: OffPolicyAlgorithm, budget: int, length: float | None) -> bool:
+    """
+    Warn (for the caller of ``learn``) when ``budget`` joint steps of ``length``-step episodes
+    cannot fill the replay buffer up to the first gradient step.
+
+    :param model: the algorithm
+    :param budget: joint steps this ``learn`` call will collect
+    :param length: joint steps per episode (``None``: unknown, and no warning before the steps)
+    :return: whether it warned
+    """
+    missing = max(model.batch_size, model.learning_starts) - model.replay_buffer.size()
+    if missing <= 0 or model.gradient_steps == 0 or length is None or budget // length >= missing:
+        return False
+    warnings.warn(no_gradient_step_message(model, budget, length), NoGradientStepWarning, stacklevel=3)
     return True
 
 
@@ -158,14 +173,7 @@ def warn_if_no_gradient_step(model: OffPolicyAlgorithm) -> None:
     Warn (for the caller of ``learn``) that ``learn`` took no gradient step because the replay
     buffer never held enough episodes.
 
-    :param model: the algorithm (its ``batch_size``, ``learning_starts`` and replay buffer)
+    :param model: the algorithm
     """
-    first = max(model.batch_size, model.learning_starts)
-    if model.gradient_steps > 0 and model.replay_buffer.size() < first:
-        warnings.warn(
-            f"learn() took no gradient step: the replay buffer holds {model.replay_buffer.size()} of the "
-            f"{first} episodes the first one needs (max(batch_size={model.batch_size}, learning_starts="
-            f"{model.learning_starts})). They count episodes, not steps (unlike DQN): train for longer or "
-            "lower them.",
-            stacklevel=3,
-        )
+    if model.gradient_steps > 0 and model.replay_buffer.size() < max(model.batch_size, model.learning_starts):
+        warnings.warn(no_gradient_step_message(model), NoGradientStepWarning, stacklevel=3)

@@ -20,11 +20,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import ProgressBarCallback
 from stable_baselines3.common.logger import Logger, configure, make_output_format
 from stable_baselines3.common.utils import get_device, get_latest_run_id
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_emix.arguments import NoGradientStepWarning, no_gradient_step_message
 from sb3_emix.compare import (
     check_two_runs_per_method,
     compare,
@@ -55,8 +55,9 @@ from sb3_emix.run import (
     SUMMARY_FILE,
     UNTRAINED_FILE,
     ReplacedRun,
+    RunProgressBar,
     RunSummary,
-    SaveRun,
+    StopAtTimesteps,
     TimedEvalCallback,
     build_run,
     env_module,
@@ -65,6 +66,7 @@ from sb3_emix.run import (
     merge_evaluations,
     merge_progress,
     model_settings,
+    save_run,
 )
 from sb3_emix.utils import atomic_save
 from sb3_emix.vec_env import team_env_settings
@@ -336,14 +338,9 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
         raise CLIError(
             f"training stopped at step {model.num_timesteps:,}: {error} ({out_dir} is marked failed: {FAILED_FILE})"
         ) from error
-    if model._n_updates == 0:
-        first = max(model.batch_size, model.learning_starts)
-        print(
-            f"No gradient step was taken: the first needs {first} episodes in the replay buffer "
-            f"(max(batch_size, learning_starts), counted in episodes) and {timesteps} steps collected "
-            f"{model._episode_num}, so the trained model is the untrained one. Raise --timesteps or lower "
-            "--learning-starts / --batch-size."
-        )
+    if model.n_updates == 0:
+        message = no_gradient_step_message(model, who=f"A run of {timesteps:,} steps")
+        print(f"{message} (--timesteps, --learning-starts, --batch-size); the trained model is the untrained one.")
     model.save(out_dir / "model.zip")
     if not args.no_replay_buffer:
         model.save_replay_buffer(out_dir / REPLAY_BUFFER_FILE)
@@ -373,7 +370,7 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
         untrained_return_std=untrained.return_std,
         trained_return_mean=trained.return_mean,
         trained_return_std=trained.return_std,
-        n_updates=model._n_updates,
+        n_updates=model.n_updates,
         replay_ratio=round(model.replay_ratio, 3),
         untrained_win_rate=untrained.win_rate,
         trained_win_rate=trained.win_rate,
@@ -407,7 +404,7 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
         wandb.tensorboard.unpatch()  # the patch outlives the run: leave later writers in this process alone
     print(
         f"Greedy evaluation: untrained {untrained.describe()} -> trained {trained.describe()} after "
-        f"{model._n_updates} gradient steps; wall time {summary.wall_time_s:.1f} s; run folder {out_dir}"
+        f"{model.n_updates} gradient steps; wall time {summary.wall_time_s:.1f} s; run folder {out_dir}"
     )
     return 0
 
@@ -532,36 +529,44 @@ def _learn_with_evaluations(
     replaced: ReplacedRun,
     with_wandb: bool,
 ) -> None:
-    """``learn`` up to ``timesteps``, evaluating every ``eval_every`` steps and saving the run then."""
-    # eval_freq counts callback calls, one per step of all n_envs copies.
+    """
+    ``learn`` up to ``timesteps`` in segments of about ``eval_every`` steps, each ending with a
+    greedy evaluation, the training episodes restarted (:meth:`EMIX.restart_episodes`) and the run
+    saved: ``--resume`` from any checkpoint computes what the uninterrupted run computes.
+    """
+    n_envs = run.train_env.num_envs
+    eval_freq = max(1, eval_every // n_envs)  # EvalCallback counts its calls, one per step of all copies
     eval_callback = TimedEvalCallback(
         run.eval_env,
         n_eval_episodes=args.eval_episodes,
-        eval_freq=max(1, eval_every // run.train_env.num_envs),
+        eval_freq=eval_freq,
         log_path=str(out_dir),
         deterministic=True,
         verbose=0,
-        callback_after_eval=SaveRun(out_dir, keep_replay_buffer=not args.no_replay_buffer, replaced=replaced),
+        seed=args.seed,
     )
-    # A resumed run evaluates on the same grid of steps as before (EvalCallback counts its calls).
-    eval_callback.n_calls = model.num_timesteps // run.train_env.num_envs
-    # SB3's own, made here so that an interrupted run closes it: SB3 closes it only at a normal
-    # end, and a rich bar left open prints a traceback as Python exits.
-    progress = ProgressBarCallback()
+    eval_callback.n_calls = model.num_timesteps // n_envs
+    progress = RunProgressBar(model.num_timesteps, timesteps)
+    logging = [_wandb_callback()] if with_wandb else []
+    if args.resume:
+        model.restart_episodes()  # the env reset as the uninterrupted run's was at this step
+    ends = [*range(eval_freq * n_envs, timesteps, eval_freq * n_envs), timesteps]
     try:
         with warnings.catch_warnings():
-            # SB3's progress bar is tqdm.rich, which warns on every run that it is experimental.
-            warnings.filterwarnings("ignore", message="rich is experimental")
-            model.learn(
-                max(0, timesteps - model.num_timesteps),
-                callback=[eval_callback, progress, *([_wandb_callback()] if with_wandb else [])],
-                log_interval=args.log_interval,
-                tb_log_name=out_dir.name,
-                reset_num_timesteps=not args.resume,
-            )
+            # A segment before the first gradient step is no news: train says it once, at the end.
+            warnings.simplefilter("ignore", NoGradientStepWarning)
+            for end in (end for end in ends if end > model.num_timesteps):
+                model.learn(
+                    end - model.num_timesteps,
+                    callback=[eval_callback, StopAtTimesteps(end), progress, *logging],
+                    log_interval=args.log_interval,
+                    tb_log_name=out_dir.name,
+                    reset_num_timesteps=False,
+                )
+                model.restart_episodes()
+                save_run(model, out_dir, keep_replay_buffer=not args.no_replay_buffer, replaced=replaced)
     finally:
-        if getattr(progress, "pbar", None) is not None:
-            progress.pbar.close()
+        progress.close()
 
 
 def _recording_env(spec: str, env_kwargs: dict[str, Any]) -> Any:

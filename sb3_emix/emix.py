@@ -224,6 +224,16 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         self._pending_steps = 0
 
     @property
+    def n_updates(self) -> int:
+        """Gradient steps taken so far (SB3's ``_n_updates``, logged as ``train/n_updates``)."""
+        return self._n_updates
+
+    @property
+    def n_episodes(self) -> int:
+        """Team episodes finished so far in training (SB3's ``_episode_num``)."""
+        return self._episode_num
+
+    @property
     def n_target_mixers(self) -> int:
         """Number m of target mixers (owned by the policy)."""
         return self.policy.n_target_mixers
@@ -369,6 +379,23 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
             self._last_rnn_states = self.policy.initial_state(self.env.num_envs)
             self.replay_buffer.drop_unfinished()  # num_timesteps restarts or never counted them
         return total_timesteps, callback
+
+    def restart_episodes(self) -> int:
+        """
+        End the training envs' episodes in progress: they are dropped (their steps stay counted,
+        the envs took them) and the next :meth:`learn` starts from envs reset with a seed derived
+        from the model's seed and :attr:`num_timesteps`. Called between two ``learn`` calls, it
+        leaves nothing that :meth:`save` and :meth:`save_replay_buffer` do not keep: a model loaded
+        from them, given its env, and restarted trains exactly as this one does (the checkpoints of
+        ``sb3-emix train`` and of the benchmarks).
+
+        :return: the steps of the dropped episodes, summed over the env copies
+        """
+        dropped = 0 if self.replay_buffer is None else self.replay_buffer.drop_unfinished()
+        self._last_obs, self._last_rnn_states = None, None
+        if self.seed is not None and self.env is not None:
+            self.env.seed(derived_seed(self.seed, "episodes", self.num_timesteps) % 2**31)
+        return dropped
 
     def _obs_tensors(self, obs: dict[str, np.ndarray]) -> tuple[th.Tensor, th.Tensor]:
         device = self.device

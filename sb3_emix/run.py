@@ -14,12 +14,13 @@ import io
 import json
 import shutil
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback, ProgressBarCallback, tqdm
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import EMIX
@@ -319,49 +320,101 @@ class ReplacedRun:
         self.aside = None
 
 
-class SaveRun(BaseCallback):
+def save_run(model: EMIX, folder: Path, keep_replay_buffer: bool = True, replaced: ReplacedRun | None = None) -> None:
     """
-    After each evaluation, save the model and its replay buffer into the run folder (atomically),
-    so that ``sb3-emix train --resume`` continues a run that was stopped or killed.
+    Save the model and its replay buffer into the run folder (atomically), so that
+    ``sb3-emix train --resume`` continues a run that was stopped or killed; then the run
+    ``--overwrite`` set aside goes, as this one now has a checkpoint.
 
+    :param model: the model, between two ``learn`` calls and restarted (:meth:`EMIX.restart_episodes`)
     :param folder: the run folder
     :param keep_replay_buffer: also save the replay buffer (``--resume`` is then exact)
-    :param replaced: the run ``--overwrite`` set aside, removed once this run has a checkpoint
+    :param replaced: the run ``--overwrite`` set aside
+    """
+    model.save(folder / "model.zip")
+    if keep_replay_buffer:
+        model.save_replay_buffer(folder / REPLAY_BUFFER_FILE)
+    if replaced is not None:
+        replaced.discard()
+
+
+class StopAtTimesteps(BaseCallback):
+    """
+    Stop ``learn`` at the step that reaches ``timesteps`` joint steps: a rollout counted in
+    episodes would otherwise run past the end of a run's segment.
+
+    :param timesteps: the step count to stop at
     """
 
-    def __init__(self, folder: Path, keep_replay_buffer: bool = True, replaced: ReplacedRun | None = None) -> None:
+    def __init__(self, timesteps: int) -> None:
         super().__init__()
-        self.folder, self.keep_replay_buffer, self.replaced = folder, keep_replay_buffer, replaced
+        self.timesteps = timesteps
 
     def _on_step(self) -> bool:
-        self.model.save(self.folder / "model.zip")
-        if self.keep_replay_buffer:
-            self.model.save_replay_buffer(self.folder / REPLAY_BUFFER_FILE)
-        if self.replaced is not None:
-            self.replaced.discard()
-        return True
+        return self.num_timesteps < self.timesteps
+
+
+class RunProgressBar(ProgressBarCallback):
+    """
+    SB3's progress bar, over a run of several ``learn`` calls: one bar from the step the run
+    starts at to its budget, closed by :meth:`close`.
+
+    :param start: the step the run starts at (a resumed run's checkpoint)
+    :param total: the run's budget in joint steps
+    """
+
+    def __init__(self, start: int, total: int) -> None:
+        super().__init__()
+        self.start, self.total = start, total
+        self.pbar = None
+
+    def _on_training_start(self) -> None:
+        if self.pbar is None:
+            with warnings.catch_warnings():
+                # SB3's progress bar is tqdm.rich, which warns on every run that it is experimental.
+                warnings.filterwarnings("ignore", message="rich is experimental")
+                self.pbar = tqdm(total=self.total, initial=self.start)
+
+    def _on_training_end(self) -> None:
+        self.pbar.refresh()
+
+    def close(self) -> None:
+        """Close the bar: SB3 closes it only at a normal end, and an open one prints a traceback at exit."""
+        if self.pbar is not None:
+            self.pbar.close()
+            self.pbar = None
 
 
 class TimedEvalCallback(EvalCallback):
     """
     SB3's ``EvalCallback`` that also keeps, as ``elapsed_s`` in ``evaluations.npz``, the seconds
-    of training (since ``learn`` began, earlier evaluations included) at which each evaluation
-    started: marl-eval's ``elapsed_time`` (:mod:`sb3_emix.marl_eval`).
+    of training (since it first saw ``learn`` begin, earlier evaluations included) at which each
+    evaluation started: marl-eval's ``elapsed_time`` (:mod:`sb3_emix.marl_eval`). With ``seed``,
+    every evaluation plays the same episodes, whatever the evaluations before it played.
 
     :param args: ``EvalCallback``'s arguments
+    :param seed: the eval env's seed before each evaluation (``None``: it goes on unseeded)
     :param kwargs: its keyword arguments
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, seed: int | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self.seed = seed
         self.evaluations_elapsed: list[float] = []
+        self._clock_start: int | None = None
+
+    def _on_training_start(self) -> None:
+        if self._clock_start is None:
+            self._clock_start = time.time_ns()
 
     def _on_step(self) -> bool:
         n_evaluations = len(self.evaluations_timesteps)
         started = time.time_ns()
+        if self.seed is not None and self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            self.eval_env.seed(self.seed)
         keep_going = super()._on_step()
         if self.log_path is not None and len(self.evaluations_timesteps) > n_evaluations:
-            self.evaluations_elapsed.append((started - self.model.start_time) / 1e9)  # SB3's clock, in ns
+            self.evaluations_elapsed.append((started - self._clock_start) / 1e9)
             path = f"{self.log_path}.npz"  # np.savez's name for EvalCallback's log_path
             with np.load(path) as written:
                 arrays = dict(written)

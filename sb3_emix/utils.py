@@ -20,19 +20,29 @@ _deferring: list[bool] = []
 
 # The random streams derived from one seed, each with an index of its own: the modules' initial
 # weights (from the policy's base seed), exploration and replay sampling (from the model's seed).
-RANDOM_STREAMS = ("agent", "agent_target", "mixer", "mixer_targets", "surprise_mixer", "exploration", "replay")
+RANDOM_STREAMS = (
+    "agent",
+    "agent_target",
+    "mixer",
+    "mixer_targets",
+    "surprise_mixer",
+    "exploration",
+    "replay",
+    "episodes",
+)
 
 
-def derived_seed(seed: int | None, stream: str) -> int:
+def derived_seed(seed: int | None, stream: str, *keys: int) -> int:
     """
     A seed for one random stream, derived from ``seed`` (numpy's ``SeedSequence``), so that each
     stream draws the same numbers whatever the others draw.
 
     :param seed: the seed it derives from (``None``: fresh entropy)
     :param stream: one of :data:`RANDOM_STREAMS`
+    :param keys: more integers it derives from (the ``episodes`` stream: the step count)
     :return: a 63-bit seed for ``torch.manual_seed`` or ``numpy.random.default_rng``
     """
-    entropy = None if seed is None else [seed, RANDOM_STREAMS.index(stream)]
+    entropy = None if seed is None else [seed, RANDOM_STREAMS.index(stream), *keys]
     return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 

@@ -80,7 +80,7 @@ def test_a_run_too_short_to_train_says_so(tmp_path, capsys):
     argv = ["train", "--preset", "climbing", "--timesteps", "5", "--eval-episodes", "1", "--output", str(tmp_path)]
     assert main(argv) == 0
     out = capsys.readouterr().out
-    assert re.search(r"no gradient step.*32 episodes.*--learning-starts", out, re.I)
+    assert re.search(r"run of 5 steps took no gradient step.*needs 32 episodes.*--learning-starts", out)
     assert "0 gradient steps" in out.splitlines()[-1]
     assert json.loads((tmp_path / "summary.json").read_text())["n_updates"] == 0
 
@@ -583,30 +583,44 @@ def test_a_non_finite_reward_from_the_cli_gets_one_line_and_the_folder_is_marked
     assert (run / "FAILED.txt").exists() and not (run / "model.zip").exists() and not (run / "summary.json").exists()
 
 
-def test_a_run_resumed_after_an_interrupt_reports_what_it_recorded_up_to_its_checkpoint(tmp_path, monkeypatch):
-    argv = ["--timesteps", "4000", "--seed", "3"]
-    assert _quick_train(tmp_path, "--output", str(tmp_path / "whole"), *argv) == 0
-    on_step = EMIX._on_step
+def test_a_run_interrupted_between_checkpoints_and_resumed_is_the_uninterrupted_run(tmp_path, monkeypatch):
+    # Episodes of 2-9 steps on 3 copies: every checkpoint (999, 1998, ...) cuts episodes in progress.
+    monkeypatch.chdir(Path(__file__).parent)  # toy_env importable from the working directory
+    argv = ["train", "--env", "toy_env:ToyEnv", "--env-kwargs", '{"random_length": true, "max_steps": 9}']
+    argv += ["--n-envs", "3", "--timesteps", "4000", "--seed", "3", "--eval-episodes", "2", "--no-gif"]
+    argv += ["--learning-starts", "4", "--batch-size", "4", "--no-overlap-learning"]
+    assert main([*argv, "--output", str(tmp_path / "whole")]) == 0
+    on_step, interrupts = EMIX._on_step, []
 
-    def interrupted(self):  # a Ctrl-C between the checkpoints of steps 2,000 and 3,000
+    def interrupted(self):  # a Ctrl-C between the checkpoints of steps 1,998 and 2,997
         on_step(self)
-        if self.num_timesteps == 2500:
+        if self.num_timesteps >= 2500 and not interrupts:
+            interrupts.append(self.num_timesteps)
             raise KeyboardInterrupt
 
     monkeypatch.setattr(EMIX, "_on_step", interrupted)
     run = tmp_path / "run"
-    assert _quick_train(tmp_path, "--output", str(run), *argv) == 130
-    monkeypatch.undo()
-    assert _quick_train(tmp_path, "--output", str(run), *argv, "--resume") == 0
+    assert main([*argv, "--output", str(run)]) == 130
+    assert EMIX.load(run / "model.zip").num_timesteps == 1998
+    monkeypatch.setattr(EMIX, "_on_step", on_step)
+    assert main([*argv, "--output", str(run), "--resume"]) == 0
+
     whole, resumed = (json.loads((tmp_path / name / "summary.json").read_text()) for name in ("whole", "run"))
-    # The untrained evaluation is the one the run made, not a re-evaluation of the checkpoint.
-    for key in ("untrained_return_mean", "untrained_return_std", "untrained_win_rate"):
-        assert resumed[key] == whole[key]
-    # Nothing past the checkpoint survives: the evaluations and the log rows are each on one grid.
-    steps = [np.load(tmp_path / name / "evaluations.npz")["timesteps"].tolist() for name in ("whole", "run")]
-    assert steps[0] == steps[1] == [1000, 2000, 3000, 4000]
-    logged = [
-        [int(r["time/total_timesteps"]) for r in csv.DictReader((tmp_path / name / "progress.csv").open())]
-        for name in ("whole", "run")
-    ]
-    assert logged[0] == logged[1] and logged[1][-1] == 4000
+    for summary in (whole, resumed):
+        del summary["wall_time_s"], summary["command"]
+    assert resumed == whole
+    evaluations = [dict(np.load(tmp_path / name / "evaluations.npz")) for name in ("whole", "run")]
+    assert evaluations[0]["timesteps"].tolist() == [999, 1998, 2997, 3996]
+    for key in evaluations[0].keys() - {"elapsed_s"}:
+        np.testing.assert_array_equal(evaluations[1][key], evaluations[0][key], err_msg=key)
+
+    def logged(name):  # progress.csv without the clock's columns
+        rows = csv.DictReader((tmp_path / name / "progress.csv").open())
+        clock = ("time/fps", "time/time_elapsed")
+        return [{k: v for k, v in row.items() if k not in clock} for row in rows]
+
+    assert logged("run") == logged("whole")
+    models = [EMIX.load(tmp_path / name / "model.zip") for name in ("whole", "run")]
+    assert models[0].num_timesteps == models[1].num_timesteps == 4002 and models[0].n_updates > 0
+    for (key, ours), theirs in zip(models[0].policy.state_dict().items(), models[1].policy.state_dict().values()):
+        assert torch.equal(ours, theirs), key

@@ -55,6 +55,30 @@ def test_resume_restores_every_piece_of_training_state(tmp_path):
     assert loaded._n_updates == model._n_updates + 5
 
 
+def test_a_model_restarted_saved_loaded_and_restarted_trains_as_the_one_that_saved_it(tmp_path):
+    def model_on(env):
+        return toy_model(env, learning_starts=4, batch_size=4, n_envs=2, seed=5)
+
+    def trained(model):
+        model.learn(400, reset_num_timesteps=False)
+        return model
+
+    whole = model_on(ToyEnv(random_length=True, max_steps=9))
+    whole.learn(290)
+    assert whole.replay_buffer.unfinished_steps() > 0  # the checkpoint cuts episodes in progress
+    dropped = whole.restart_episodes()
+    assert dropped > 0 and whole.replay_buffer.unfinished_steps() == 0 and whole.num_timesteps == 294
+    whole.save(tmp_path / "m")
+    whole.save_replay_buffer(tmp_path / "b")
+    loaded = EMIX.load(tmp_path / "m.zip", env=ToyEnv(random_length=True, max_steps=9), device="cpu")
+    loaded.load_replay_buffer(tmp_path / "b.pkl")
+    loaded.restart_episodes()  # the new env reset as the saved model's will be
+    trained(whole), trained(loaded)
+    assert loaded.num_timesteps == whole.num_timesteps and loaded.n_updates == whole.n_updates > 0
+    for (name, ours), theirs in zip(whole.policy.state_dict().items(), loaded.policy.state_dict().values()):
+        assert th.equal(ours, theirs), name
+
+
 def _greedy_return(model, n: int = 30) -> float:
     env = make_team_vec_env(ToyEnv())
     env.seed(123)

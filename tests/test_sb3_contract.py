@@ -16,6 +16,7 @@ from stable_baselines3.common.logger import configure
 from toy_env import ToyEnv
 
 from sb3_emix import EMIX, EpisodeReplayBuffer, make_team_vec_env
+from sb3_emix.arguments import NoGradientStepWarning
 from sb3_emix.emix import DEFAULT_LOG_INTERVAL
 from sb3_emix.envs import mpe2_module
 from sb3_emix.vec_env import RESET_KEY, STEP_KEY, TeamInfoWrapper, TeamResetRecord, TeamStepRecord
@@ -411,7 +412,8 @@ def test_bad_settings_get_a_clear_error(kwargs, words):
 
 def test_a_budget_that_cannot_reach_the_first_update_warns_at_learn():
     model = toy_model(learning_starts=8)  # 6-step episodes: the first update needs 48 steps
-    with pytest.warns(UserWarning, match=r"no gradient step.*8 episodes.*about 2 episodes.*at least 48"):
+    words = r"will likely take no gradient step.*about 2 episodes.*needs 8 episodes.*at least 48"
+    with pytest.warns(NoGradientStepWarning, match=words):
         model.learn(12)
     assert model._n_updates == 0
     with warnings.catch_warnings():
@@ -423,7 +425,7 @@ def test_a_budget_that_cannot_reach_the_first_update_warns_at_learn():
 def test_a_learn_that_took_no_gradient_step_says_so_when_the_episode_length_is_unknown():
     model = toy_model(learning_starts=8)
     model.env.venv.max_episode_steps = None  # an env that declares no time limit
-    with pytest.warns(UserWarning, match=r"took no gradient step.*holds 2 of the 8 episodes"):
+    with pytest.warns(UserWarning, match=r"took no gradient step.*needs 8 episodes.*holds 2"):
         model.learn(12)
 
 

@@ -201,7 +201,7 @@ class _Objective:
             seed=run.seed,
             trained_return_mean=float(callback.last_mean_reward),
             trained_return_std=float(np.std(callback.evaluations_results[-1])),
-            n_updates=model._n_updates,
+            n_updates=model.n_updates,
             replay_ratio=round(model.replay_ratio, 3),
             trained_win_rate=float(np.mean(wins[-1])) if wins and wins[-1] else None,
             wall_time_s=round(wall_time, 2),
