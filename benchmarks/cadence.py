@@ -24,7 +24,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_emix import EMIX, make_team_vec_env
 from sb3_emix.envs import simple_spread
-from sb3_emix.presets import METHODS
+from sb3_emix.zoo.presets import METHODS
 
 RESULTS = "benchmarks/results/cadence_jaxmarl.json"
 ENV_KWARGS = {"N": 3, "local_ratio": 0.5, "max_cycles": 25, "continuous_actions": False}
@@ -35,7 +35,7 @@ def run(method: str, timesteps: int, seed: int) -> dict[str, object]:
     """
     Train at JaxMARL's cadence and evaluate greedily.
 
-    :param method: a name of :data:`~sb3_emix.presets.METHODS`
+    :param method: a name of :data:`~sb3_emix.zoo.presets.METHODS`
     :param timesteps: joint env steps
     :param seed: seed of the model and the envs
     :return: the settings and figures

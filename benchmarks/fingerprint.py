@@ -37,7 +37,10 @@ def main() -> None:
 
     import sb3_emix
     from sb3_emix import EMIX
-    from sb3_emix.presets import get_preset, make_env
+    try:
+        from sb3_emix.zoo.presets import get_preset, make_env
+    except ImportError:  # a tree from before the library and the zoo were apart
+        from sb3_emix.presets import get_preset, make_env
 
     if not sb3_emix.__file__.startswith(str(Path(args.root).resolve())):
         raise SystemExit(f"imported {sb3_emix.__file__}, not the package under {args.root}")
@@ -51,7 +54,9 @@ def main() -> None:
         digest = hashlib.sha256()
         for _name, value in sorted(model.policy.state_dict().items()):
             digest.update(value.detach().cpu().numpy().tobytes())
-        print(f"{method} {model._n_updates} {digest.hexdigest()[:16]}", flush=True)
+        # A tree from before the public counter has only SB3's private one.
+        n_updates = model.n_updates if hasattr(type(model), "n_updates") else model._n_updates
+        print(f"{method} {n_updates} {digest.hexdigest()[:16]}", flush=True)
 
 
 if __name__ == "__main__":

@@ -56,7 +56,7 @@ from sb3_emix import EMIX  # noqa: E402
 from sb3_emix.agents import PackedGRU, RNNAgent  # noqa: E402
 from sb3_emix.buffers import EpisodeBatch  # noqa: E402
 from sb3_emix.loss import LossSettings, gradient_step  # noqa: E402
-from sb3_emix.presets import METHODS, PRESETS, build_team_env  # noqa: E402
+from sb3_emix.zoo.presets import METHODS, PRESETS, build_team_env  # noqa: E402
 
 RESULTS = "benchmarks/results/learner_rate.json"
 TASKS = ("smax-3m", "smax-10m_vs_11m", "simple_spread")
@@ -88,7 +88,7 @@ def models_on_one_buffer(task: str, fill_steps: int, methods: tuple[str, ...]) -
 
     :param task: preset name
     :param fill_steps: joint steps collected (learning off)
-    :param methods: names of :data:`~sb3_emix.presets.METHODS`
+    :param methods: names of :data:`~sb3_emix.zoo.presets.METHODS`
     """
     preset = PRESETS[task]
     models = {}
@@ -280,7 +280,7 @@ def end_to_end(task: str, method: str, n_envs: int, overlap: bool, warm_steps: i
     Joint env steps per second of ``learn()`` at ``task``'s preset once learning runs.
 
     :param task: an SMAX preset
-    :param method: a name of :data:`~sb3_emix.presets.METHODS`
+    :param method: a name of :data:`~sb3_emix.zoo.presets.METHODS`
     :param n_envs: SMAX copies
     :param overlap: gradient steps in the learner process
     :param warm_steps: joint steps before the timed window (the buffer fills, the learner starts)

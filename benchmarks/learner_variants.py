@@ -30,7 +30,7 @@ import torch as th
 from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 
 from sb3_emix import EMIX
-from sb3_emix.presets import METHODS, PRESETS, build_team_env
+from sb3_emix.zoo.presets import METHODS, PRESETS, build_team_env
 
 RESULTS = "benchmarks/results/learner_variants.json"
 METHOD_SETTINGS: dict[str, dict[str, Any]] = {"EMIX": {}, "QMIX": METHODS["QMIX"]}

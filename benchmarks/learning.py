@@ -5,8 +5,8 @@
     python benchmarks/learning.py --plot-only
     python benchmarks/learning.py --storage postgresql://user:pw@host/optuna --study-name grid   # on every machine
 
-The four methods are settings of the same :class:`~sb3_emix.EMIX` class (see :data:`sb3_emix.presets.METHODS`),
-trained on each task with its preset's env and ``model_kwargs`` (:mod:`sb3_emix.presets`), the
+The four methods are settings of the same :class:`~sb3_emix.EMIX` class (see :data:`sb3_emix.zoo.presets.METHODS`),
+trained on each task with its preset's env and ``model_kwargs`` (:mod:`sb3_emix.zoo.presets`), the
 method's ``beta``, ``n_target_mixers`` and ``mixer`` taking precedence. Each run (task, method,
 seed) is one process with one torch thread.
 
@@ -54,7 +54,7 @@ from learning_grid import export_grid, open_grid_study, run_grid
 from learning_report import write_reports
 from learning_runs import BENCH_METHODS, DEFAULT_OUT, DEFAULT_TASKS, RunSpec, is_complete, run_all
 
-from sb3_emix.presets import METHODS, PRESETS, get_preset
+from sb3_emix.zoo.presets import METHODS, PRESETS, get_preset
 
 
 def parse_timesteps(tokens: Sequence[str] | None, tasks: Sequence[str]) -> dict[str, int]:
@@ -215,8 +215,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main_with_storage(args: argparse.Namespace, specs: Sequence[RunSpec], command: str, out_dir: Path) -> int:
     """``main`` with ``--storage``: run this machine's workers of the shared grid, then report from the storage."""
     try:
-        from sb3_emix.tune import TuneError
-        from sb3_emix.tune.storage import shown_url
+        from sb3_emix.zoo.tune import TuneError
+        from sb3_emix.zoo.tune.storage import shown_url
     except ImportError as error:
         print(f"learning.py: error: --storage {error}", file=sys.stderr)
         return 2

@@ -56,7 +56,7 @@ def open_grid_study(url: str, study_name: str, specs: Sequence[RunSpec], heartbe
     """
     import optuna
 
-    from sb3_emix.tune import TuneError, open_storage
+    from sb3_emix.zoo.tune import TuneError, open_storage
 
     study = optuna.create_study(
         storage=open_storage(url, heartbeat_interval), study_name=study_name, direction="maximize", load_if_exists=True
@@ -87,7 +87,7 @@ def enqueue_missing_cells(study: Any, specs: Sequence[RunSpec]) -> int:
     import optuna
     from optuna.trial import TrialState
 
-    from sb3_emix.tune.storage import quiet_experimental
+    from sb3_emix.zoo.tune.storage import quiet_experimental
 
     with quiet_experimental():
         optuna.storages.fail_stale_trials(study)
@@ -176,7 +176,7 @@ def grid_worker(url: str, study_name: str, specs: Sequence[RunSpec], heartbeat_i
     """
     from optuna.trial import TrialState
 
-    from sb3_emix.tune.storage import quiet_experimental
+    from sb3_emix.zoo.tune.storage import quiet_experimental
 
     study = open_grid_study(url, study_name, specs, heartbeat_interval)
     enqueue_missing_cells(study, specs)

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 from learning_runs import BENCH_METHODS, CSV_FIELDS, DIAGNOSTICS, format_cell, read_run_csv, run_csv_path
 
-from sb3_emix.marl_eval import MarlEvalRun, MarlEvalStep, environment_name, write_marl_eval
-from sb3_emix.presets import PRESETS
+from sb3_emix.zoo.marl_eval import MarlEvalRun, MarlEvalStep, environment_name, write_marl_eval
+from sb3_emix.zoo.presets import PRESETS
 
 # What marl_eval_runs' values are, said where the file is written and in benchmarks/README.md.
 MARL_EVAL_VALUES = (
@@ -397,7 +397,7 @@ def rliable_section(
     :return: the lines (a note instead when rliable is not installed)
     """
     try:
-        from sb3_emix.compare import compare, comparison_table, plot_comparison
+        from sb3_emix.zoo.compare import compare, comparison_table, plot_comparison
     except ImportError as error:  # pragma: no cover - the compare extra is part of the test extra
         return [f"(rliable's estimates need the compare extra: {error})"]
     lines = []
@@ -450,7 +450,7 @@ def write_results_md(
         "",
         "Greedy (epsilon 0) team return at the end of training: mean ± 95% confidence-interval half-width",
         "over seeds (Student's t, n - 1 degrees of freedom); n = number of seeds. Each method is the",
-        "task preset's settings (`sb3_emix.presets`) with:",
+        "task preset's settings (`sb3_emix.zoo.presets`) with:",
         "",
         settings,
         "",
@@ -539,7 +539,7 @@ def write_reports(
 
 def marl_eval_runs(rows: Sequence[dict[str, Any]]) -> list[MarlEvalRun]:
     """
-    The benchmark's runs for marl-eval's JSON (:mod:`sb3_emix.marl_eval`): each row one
+    The benchmark's runs for marl-eval's JSON (:mod:`sb3_emix.zoo.marl_eval`): each row one
     evaluation (``step_count`` its timesteps, ``elapsed_time`` its ``wall_time_s``), whose
     ``return`` is one value, the evaluation's mean (the CSV keeps no per-episode returns), with
     ``eval_win_rate`` as ``win_rate`` where the run has one; ``absolute_metrics`` is the run's

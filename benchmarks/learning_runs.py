@@ -26,10 +26,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_emix import EMIX
 from sb3_emix.evaluation import evaluate_team
-from sb3_emix.policies import SURPRISE_UPDATES
-from sb3_emix.presets import METHODS, get_preset
-from sb3_emix.run import build_run
+from sb3_emix.surprise import SURPRISE_UPDATES
 from sb3_emix.utils import atomic_save
+from sb3_emix.zoo.presets import METHODS, get_preset
+from sb3_emix.zoo.run import build_run
 
 DEFAULT_TASKS = ("simple_spread", "lbf-8x8-2p-2f-coop", "rware-tiny-2ag")
 DEFAULT_OUT = "benchmarks/results/learning"
@@ -77,7 +77,7 @@ class RunSpec:
     """
     One benchmark run: a method trained on a task with a seed.
 
-    :param task: preset name (:data:`sb3_emix.presets.PRESETS`)
+    :param task: preset name (:data:`sb3_emix.zoo.presets.PRESETS`)
     :param method: key of :data:`BENCH_METHODS`
     :param seed: random seed of the model and the training env
     :param timesteps: joint env steps to train for

@@ -52,8 +52,8 @@ def main(argv: list[str] | None = None) -> None:
 
     import sb3_emix
     from sb3_emix.loss import agent_q_values, surprise_term
-    from sb3_emix.presets import get_preset
-    from sb3_emix.run import build_run
+    from sb3_emix.zoo.presets import get_preset
+    from sb3_emix.zoo.run import build_run
 
     if not sb3_emix.__file__.startswith(str(Path(args.root).resolve())):
         raise SystemExit(f"imported {sb3_emix.__file__}, not the package under {args.root}")

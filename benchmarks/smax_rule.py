@@ -159,7 +159,7 @@ def compare_map(
         )
     complete = {m: v for m, v in finals.items() if len(v) >= 2}
     if baseline in complete and len(complete) > 1:
-        from sb3_emix.compare import compare, comparison_table
+        from sb3_emix.zoo.compare import compare, comparison_table
 
         print(f"\nrliable over the final win rates (IQM, probability of improvement over {baseline}):\n")
         print(comparison_table(compare(complete, baseline, task=task)))

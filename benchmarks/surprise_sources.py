@@ -37,7 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_emix import EMIX
 from sb3_emix.loss import observation_std
-from sb3_emix.presets import get_preset, make_env
+from sb3_emix.zoo.presets import get_preset, make_env
 
 
 @dataclass

@@ -36,7 +36,7 @@ from stable_baselines3.common.logger import Logger
 import sb3_emix.loss
 from sb3_emix import EMIX
 from sb3_emix.buffers import EpisodeAccumulator
-from sb3_emix.presets import METHODS, build_team_env
+from sb3_emix.zoo.presets import METHODS, build_team_env
 
 TASKS = {"simple_spread": "simple_spread", "lbf": "lbf-8x8-2p-2f-coop"}
 # The committed figures (docs/performance.md quotes them); only a full run replaces them.
@@ -444,7 +444,7 @@ def memory(task: str, steps: int, threads: int, mmap_threshold: int | None = Non
 import json, resource, torch
 torch.set_num_threads({threads})
 from sb3_emix import EMIX
-from sb3_emix.presets import make_env
+from sb3_emix.zoo.presets import make_env
 model = EMIX("MlpPolicy", make_env({task!r}), seed=0, device="cpu")
 model.learn({steps})
 buffer = model.replay_buffer
@@ -487,7 +487,7 @@ def smax_compile_s(n_envs: int) -> float:
 import time
 start = time.perf_counter()
 import numpy as np
-from sb3_emix.presets import build_team_env
+from sb3_emix.zoo.presets import build_team_env
 env = build_team_env("smax-3m", n_envs={n_envs})
 obs = env.reset()
 env.step((np.random.default_rng(0).random(obs["action_mask"].shape) * obs["action_mask"]).argmax(-1))

@@ -15,6 +15,9 @@ from typing import Any
 
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
+from sb3_emix.mixers import MIXERS, Mixer, VDNMixer
+from sb3_emix.surprise import SURPRISE_UPDATES
+
 
 def _check(name: str, value: Any, ok: bool, allowed: str, meaning: str) -> None:
     if not ok:
@@ -40,6 +43,45 @@ def policy_class(policy: str | type, aliases: dict[str, type]) -> type:
     if policy not in aliases:
         raise ValueError(f"Unknown policy {policy!r}; EMIX has {list(aliases)}")
     return aliases[policy]
+
+
+def check_surprise_update(surprise_update: Any) -> None:
+    """
+    Refuse a reading of the surprise term that EMIX does not have.
+
+    :param surprise_update: one of :data:`~sb3_emix.surprise.SURPRISE_UPDATES`
+    """
+    if surprise_update not in SURPRISE_UPDATES:
+        raise ValueError(f"surprise_update must be one of {SURPRISE_UPDATES}, got {surprise_update!r}")
+
+
+def check_structure_arguments(
+    mixer: str, mixer_class: type[Mixer] | None, surprise_update: str, n_target_mixers: int
+) -> type[Mixer]:
+    """
+    Refuse network settings that cannot be built, and name the mixer's class.
+
+    :param mixer: name of a mixer in :data:`~sb3_emix.mixers.MIXERS`
+    :param mixer_class: a :class:`~sb3_emix.mixers.Mixer` subclass to use instead (``None``: the named one)
+    :param surprise_update: reading of the surprise term (:func:`check_surprise_update`)
+    :param n_target_mixers: target mixers of the Maxmin, at least 1 (1 with VDN)
+    :return: the mixer's class
+    """
+    if mixer_class is None:
+        if mixer not in MIXERS:
+            raise ValueError(f"mixer must be one of {list(MIXERS)} (or pass policy_kwargs mixer_class), got {mixer!r}")
+        mixer_class = MIXERS[mixer]
+    elif not (isinstance(mixer_class, type) and issubclass(mixer_class, Mixer)):
+        raise TypeError(f"mixer_class must be a subclass of sb3_emix.mixers.Mixer, got {mixer_class!r}")
+    check_surprise_update(surprise_update)
+    if n_target_mixers < 1:
+        raise ValueError(f"n_target_mixers must be >= 1, got {n_target_mixers}")
+    if issubclass(mixer_class, VDNMixer) and n_target_mixers > 1:
+        raise ValueError(
+            f"n_target_mixers={n_target_mixers} with VDN: VDN's mixer has no parameters, so its target "
+            "mixers would all be the same sum and the Maxmin a no-op. Use n_target_mixers=1."
+        )
+    return mixer_class
 
 
 def check_buffer_arguments(buffer_size: int, learning_starts: int, batch_size: int) -> None:

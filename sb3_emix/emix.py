@@ -239,14 +239,9 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         return self.policy.n_target_mixers
 
     @property
-    def mixer_name(self) -> str:
-        """Name of the mixer (owned by the policy, whose ``mixer`` is the network itself)."""
-        return self.policy.mixer_name
-
-    @property
     def mixer(self) -> str:
-        """The ``mixer`` argument: :attr:`mixer_name`."""
-        return self.mixer_name
+        """The mixer's kind, the ``mixer`` argument (owned by the policy, whose ``mixer`` is the network)."""
+        return self.policy.mixer_kind
 
     @property
     def surprise_update(self) -> str:
@@ -384,8 +379,8 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         """
         End the training envs' episodes in progress: they are dropped (their steps stay counted,
         the envs took them) and the next :meth:`learn` starts from envs reset with a seed derived
-        from the model's seed and :attr:`num_timesteps`. Called between two ``learn`` calls, it
-        leaves nothing that :meth:`save` and :meth:`save_replay_buffer` do not keep: a model loaded
+        from the model's seed and ``num_timesteps``. Called between two ``learn`` calls, it
+        leaves nothing that :meth:`save` and ``save_replay_buffer`` do not keep: a model loaded
         from them, given its env, and restarted trains exactly as this one does (the checkpoints of
         ``sb3-emix train`` and of the benchmarks).
 

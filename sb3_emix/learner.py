@@ -131,7 +131,7 @@ def _stop(process: Any, connection: Any) -> None:
 class LearnerProcess:
     """
     A learner process for one policy: one round of gradient steps at a time, started by
-    :meth:`start` and waited for by :meth:`join`.
+    :meth:`~LearnerProcess.start` and waited for by :meth:`~LearnerProcess.join`.
 
     Starting it moves the policy's parameters and buffers into shared memory (in place: every
     reference to them stays valid). The process is spawned, not forked, so a script using it

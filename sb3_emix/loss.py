@@ -200,7 +200,7 @@ def head_statistics(
     """
     How far apart the Maxmin's target heads are, as sums over real transitions divided by
     ``n_real`` (so that a batch's chunks add up): ``head_gap_abs`` (mean of the heads minus their
-    min), ``q_next_abs`` (|mean of the heads|; :func:`batch_statistics` logs their ratio as
+    min), ``q_next_abs`` (``|mean of the heads|``; :func:`batch_statistics` logs their ratio as
     ``head_gap``) and ``oldest_head_min`` (share of transitions where the head with the oldest
     snapshot is the min; NaN while every head holds the same snapshot).
 

@@ -79,7 +79,7 @@ class Mixer(nn.Module):
 
 class QMixer(Mixer):
     """
-    QMIX's monotonic mixer: Q_tot = ELU(q @ |W1(s)| + b1(s)) @ |W2(s)| + V(s).
+    QMIX's monotonic mixer: ``Q_tot = ELU(q @ |W1(s)| + b1(s)) @ |W2(s)| + V(s)``.
 
     Hypernetworks (hidden ``hypernet_dim``) map the state to the weights. With ``n_heads > 1``
     this holds that many independent mixers (the target mixers), evaluated together.

@@ -1,7 +1,6 @@
 """The EMIX policy: it owns every network (agents, mixers, the surprise mixer) and acts.
 
-The networks have files of their own (``agents.py``, ``mixers.py``, ``surprise.py``); the names
-that saved models and user code reach through this module are re-exported here.
+The networks have files of their own (``agents.py``, ``mixers.py``, ``surprise.py``).
 """
 
 from __future__ import annotations
@@ -18,22 +17,10 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_emix.agents import AgentSnapshot, RNNAgent
-from sb3_emix.mixers import MIXERS, Mixer, QMixer, VDNMixer
-from sb3_emix.surprise import SURPRISE_UPDATES, SurpriseMixer, SurpriseScale
+from sb3_emix.arguments import check_structure_arguments
+from sb3_emix.mixers import Mixer, QMixer
+from sb3_emix.surprise import SurpriseMixer, SurpriseScale
 from sb3_emix.utils import derived_seed
-
-__all__ = [
-    "MIXERS",
-    "SURPRISE_UPDATES",
-    "AgentSnapshot",
-    "EMIXPolicy",
-    "Mixer",
-    "QMixer",
-    "RNNAgent",
-    "SurpriseMixer",
-    "SurpriseScale",
-    "VDNMixer",
-]
 
 
 class EMIXPolicy(BasePolicy):
@@ -45,13 +32,13 @@ class EMIXPolicy(BasePolicy):
     :param observation_space: the team VecEnv's Dict observation space
     :param action_space: the team VecEnv's ``MultiDiscrete([A] * N)`` action space
     :param lr_schedule: learning rate schedule
-    :param mixer: name of a mixer in :data:`MIXERS` (``"qmix"``, ``"vdn"``)
+    :param mixer: name of a mixer in :data:`~sb3_emix.mixers.MIXERS` (``"qmix"``, ``"vdn"``)
     :param mixer_class: a :class:`~sb3_emix.mixers.Mixer` subclass to use instead of the named one
     :param mixer_kwargs: keyword arguments of ``mixer_class`` (default: none; QMIX's sizes come
         from ``mixer_embed_dim`` and ``hypernet_dim``)
     :param n_target_mixers: number m of target mixers (Maxmin over them)
     :param use_surprise: build the surprise mixers (``beta > 0``)
-    :param surprise_update: reading of the surprise term, one of :data:`SURPRISE_UPDATES`; in
+    :param surprise_update: reading of the surprise term, one of :data:`~sb3_emix.surprise.SURPRISE_UPDATES`; in
         both the surprise mixer keeps its initial weights (it is not optimised and serves as its
         own target), and ``"scaled"`` adds :class:`~sb3_emix.surprise.SurpriseScale`'s running statistics
     :param agent_hidden_dim: GRU hidden size of the agent
@@ -81,23 +68,7 @@ class EMIXPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = th.optim.RMSprop,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        if mixer_class is None:
-            if mixer not in MIXERS:
-                raise ValueError(
-                    f"mixer must be one of {list(MIXERS)} (or pass policy_kwargs mixer_class), got {mixer!r}"
-                )
-            mixer_class = MIXERS[mixer]
-        elif not (isinstance(mixer_class, type) and issubclass(mixer_class, Mixer)):
-            raise TypeError(f"mixer_class must be a subclass of sb3_emix.policies.Mixer, got {mixer_class!r}")
-        if surprise_update not in SURPRISE_UPDATES:
-            raise ValueError(f"surprise_update must be one of {SURPRISE_UPDATES}, got {surprise_update!r}")
-        if n_target_mixers < 1:
-            raise ValueError(f"n_target_mixers must be >= 1, got {n_target_mixers}")
-        if issubclass(mixer_class, VDNMixer) and n_target_mixers > 1:
-            raise ValueError(
-                f"n_target_mixers={n_target_mixers} with VDN: VDN's mixer has no parameters, so its target "
-                "mixers would all be the same sum and the Maxmin a no-op. Use n_target_mixers=1."
-            )
+        mixer_class = check_structure_arguments(mixer, mixer_class, surprise_update, n_target_mixers)
         if optimizer_class is th.optim.RMSprop:
             # The paper's RMSprop settings (PyMARL's), unless overridden one by one.
             optimizer_kwargs = {"alpha": 0.99, "eps": 1e-5, **(optimizer_kwargs or {})}
@@ -112,7 +83,7 @@ class EMIXPolicy(BasePolicy):
         self.state_dim = (
             observation_space["state"].shape[0] if "state" in observation_space.spaces else self.n_agents * self.obs_dim
         )
-        self.mixer_name, self.mixer_class, self.n_target_mixers = mixer, mixer_class, n_target_mixers
+        self.mixer_kind, self.mixer_class, self.n_target_mixers = mixer, mixer_class, n_target_mixers
         self.mixer_kwargs = dict(mixer_kwargs or {})
         self.use_surprise = use_surprise
         self.surprise_update = surprise_update
@@ -184,7 +155,7 @@ class EMIXPolicy(BasePolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(
-            mixer=self.mixer_name,
+            mixer=self.mixer_kind,
             mixer_class=self.mixer_class,
             mixer_kwargs=self.mixer_kwargs,
             n_target_mixers=self.n_target_mixers,

@@ -4,7 +4,7 @@ SB3 writes the attributes it cannot put in JSON (the policy class, the spaces, t
 numpy generator) as cloudpickle inside the zip's ``data``, and ``load`` unpickles them: a crafted
 zip runs its code right there. EMIX's ``save`` also writes every one of those attributes as plain
 JSON (:func:`plain_record`); a safe load (``EMIX.load(path, safe=True)``, and always
-:func:`sb3_emix.hub.load_from_hub`) rebuilds them from that record and hands them to SB3 as
+:func:`sb3_emix.zoo.hub.load_from_hub`) rebuilds them from that record and hands them to SB3 as
 ``custom_objects``, which SB3 uses *instead of* unpickling (``save_util.json_to_data``). The
 networks' tensors are read by ``torch.load(weights_only=True)`` either way. Anything pickled that
 the record cannot replace is refused, by name, before SB3 reads the file.

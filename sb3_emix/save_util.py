@@ -17,8 +17,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_emix.arguments import check_surprise_update
 from sb3_emix.safe_load import safe_custom_objects
-from sb3_emix.surprise import SURPRISE_UPDATES
 from sb3_emix.utils import atomic_save
 from sb3_emix.vec_env import TEAM_SETTINGS, as_team_vec_env, describe_team_space
 
@@ -63,8 +63,11 @@ def check_reading_supported(data: dict[str, Any], path: CheckpointPath) -> None:
     :param path: the checkpoint, for the message
     """
     reading = (data.get("policy_kwargs") or {}).get("surprise_update")
-    if reading is not None and reading not in SURPRISE_UPDATES:
-        raise ValueError(f"Cannot load {path}: surprise_update must be one of {SURPRISE_UPDATES}, got {reading!r}.")
+    if reading is not None:
+        try:
+            check_surprise_update(reading)
+        except ValueError as error:
+            raise ValueError(f"Cannot load {path}: {error}.") from error
 
 
 def check_structure_unchanged(data: dict[str, Any], kwargs: dict[str, Any], path: CheckpointPath) -> None:

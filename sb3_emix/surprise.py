@@ -210,7 +210,7 @@ class RunningMoments(nn.Module):
         """
         One batch's total weight, weighted mean and weighted variance over its sample dimensions.
 
-        :param x: [..., *shape] samples
+        :param x: ``[..., *shape]`` samples
         :param weight: [...] each sample's weight (the padding mask)
         :return: ``(total, mean, var)``, or ``None`` for a batch of weight 0
         """
@@ -250,7 +250,7 @@ class RunningMoments(nn.Module):
         """
         Average in one batch (in place, so a copy in shared memory sees it).
 
-        :param x: [..., *shape] samples
+        :param x: ``[..., *shape]`` samples
         :param weight: [...] each sample's weight (the padding mask); a batch of weight 0 is skipped
         """
         self.update_with(self.moments(x, weight))
@@ -280,7 +280,7 @@ class RunningMoments(nn.Module):
         """
         ``(x - mean) / sqrt(var + 1e-8)``, clipped to +-10 (SB3's ``VecNormalize`` defaults).
 
-        :param x: [..., *shape]
+        :param x: ``[..., *shape]``
         :return: the standardised samples
         """
         return ((x - self.mean) / th.sqrt(self.var + 1e-8)).clamp(-10.0, 10.0)

@@ -129,7 +129,7 @@ def check_parallel_env(env: Any) -> None:
         raise TypeError(
             f"EMIX takes a PettingZoo ParallelEnv, not a name ({env!r}): build the env first, e.g. "
             "`from sb3_emix.envs import simple_spread; env = simple_spread(N=3, local_ratio=0.0, "
-            "continuous_actions=False)`, or a shipped task with `sb3_emix.presets.make_env(name)` "
+            "continuous_actions=False)`, or a shipped task with `sb3_emix.zoo.presets.make_env(name)` "
             "(`sb3-emix presets` lists the names)."
         )
     if not isinstance(env, ParallelEnv):
@@ -402,7 +402,7 @@ class TeamVecEnv(VecEnv):
         return out
 
     def reset(self) -> dict[str, np.ndarray]:
-        """Reset every copy, seeded by the last :meth:`seed` call if any."""
+        """Reset every copy, seeded by the last ``seed`` call if any."""
         seed = self._seeds[0]
         obs, infos = self.slot_env.reset(seed=seed)
         infos = self._infos(infos)

@@ -32,7 +32,7 @@ TESTS = [
 ]
 LOSS, POLICIES, EMIX = "sb3_emix/loss.py", "sb3_emix/policies.py", "sb3_emix/emix.py"
 AGENTS, SURPRISE, BUFFERS = "sb3_emix/agents.py", "sb3_emix/surprise.py", "sb3_emix/buffers.py"
-MIXERS_FILE, PRESETS = "sb3_emix/mixers.py", "sb3_emix/presets.py"
+MIXERS_FILE, PRESETS = "sb3_emix/mixers.py", "sb3_emix/zoo/presets.py"
 SMAX_STEPS_LINE = '"gradient_steps": 36'
 
 # (name, file, [(original text, its broken replacement), ...])

@@ -276,11 +276,11 @@ def test_the_smax_rule_judges_paired_win_rates_by_the_plans_intervals(tmp_path, 
     sys.path.insert(0, str(REPO / "benchmarks"))
     import learning_report
 
-    import sb3_emix.compare
+    import sb3_emix.zoo.compare
 
     smax_rule = load_script("smax_rule")
     # rliable's intervals are not checked here: few resamples keep the test short.
-    monkeypatch.setattr(sb3_emix.compare, "compare", functools.partial(sb3_emix.compare.compare, reps=200))
+    monkeypatch.setattr(sb3_emix.zoo.compare, "compare", functools.partial(sb3_emix.zoo.compare.compare, reps=200))
     # Final win rates (%) per seed; each run is evaluated at 0, 500k and 1M steps with win rates
     # 0, final / 2 and final, so its area under the curve is final / 2 (trapezoids 0.5 * final / 4
     # and 0.5 * 3 * final / 4).

@@ -17,12 +17,13 @@ import pytest
 import torch
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_emix import EMIX, commands
-from sb3_emix.cli import build_parser, main
-from sb3_emix.policies import MIXERS, VDNMixer
-from sb3_emix.presets import METHODS, PRESETS, build_team_env, get_preset, method_name
-from sb3_emix.run import model_settings
+from sb3_emix import EMIX
+from sb3_emix.mixers import MIXERS, VDNMixer
 from sb3_emix.vec_env import check_team_vec_env
+from sb3_emix.zoo import commands
+from sb3_emix.zoo.cli import build_parser, main
+from sb3_emix.zoo.presets import METHODS, PRESETS, build_team_env, get_preset, method_name
+from sb3_emix.zoo.run import model_settings
 
 REPO = Path(__file__).resolve().parents[1]
 SUMMARY_KEYS = {
@@ -126,7 +127,7 @@ def test_the_learning_curve_marks_the_final_greedy_evaluation_apart_from_evalcal
     from matplotlib.figure import Figure
 
     from sb3_emix.evaluation import TeamEvaluation
-    from sb3_emix.plotting import plot_learning_curve
+    from sb3_emix.zoo.plotting import plot_learning_curve
 
     (tmp_path / "progress.csv").write_text("time/total_timesteps,rollout/ep_rew_mean\n1000,-150\n2000,-120\n")
     results = np.array([[-130.0, -120.0, -110.0], [-100.0, -97.3, -94.6]])  # EvalCallback's last: -97.3
@@ -277,7 +278,7 @@ def test_evaluate_on_a_corrupt_file_says_only_what_helps(tmp_path, capsys):
 
 def test_module_entry_point_exit_status():
     result = subprocess.run(
-        [sys.executable, "-m", "sb3_emix.cli", "train", "--env", "no_such_module:env"],
+        [sys.executable, "-m", "sb3_emix.zoo.cli", "train", "--env", "no_such_module:env"],
         capture_output=True,
         text=True,
         env=SUBPROCESS_ENV,
@@ -527,7 +528,7 @@ def test_cuda_without_cuda_is_refused_rather_than_recorded_untruthfully(capsys, 
 
 def test_ctrl_c_ends_train_with_one_line_naming_the_checkpoint_and_status_130(tmp_path):
     run = tmp_path / "run"
-    argv = [sys.executable, "-m", "sb3_emix.cli", "train", "--preset", "climbing", "--timesteps", "20000"]
+    argv = [sys.executable, "-m", "sb3_emix.zoo.cli", "train", "--preset", "climbing", "--timesteps", "20000"]
     argv += ["--eval-episodes", "1", "--no-overlap-learning", "--no-gif", "--output", str(run)]
 
     # As a terminal sends it: to a process with Python's own SIGINT handler. Under a background job

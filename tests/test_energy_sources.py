@@ -17,8 +17,8 @@ from toy_env import ToyEnv
 
 from sb3_emix import EMIX
 from sb3_emix.loss import agent_q_values, emix_loss, observation_std, surprise_term
-from sb3_emix.presets import METHODS
 from sb3_emix.surprise import SurpriseScale
+from sb3_emix.zoo.presets import METHODS
 
 
 def batch_for(model):

@@ -1,4 +1,4 @@
-"""Sharing a run on the Hugging Face Hub (``sb3-emix push``, ``sb3_emix.hub``).
+"""Sharing a run on the Hugging Face Hub (``sb3-emix push``, ``sb3_emix.zoo.hub``).
 
 The folder that would be uploaded is built and read back for real; only the three calls that
 would reach the Hub (``HfApi.create_repo``, ``HfApi.upload_folder``, ``hf_hub_download``) are
@@ -20,12 +20,12 @@ import yaml
 from conftest import spread_env
 
 from sb3_emix import EMIX, make_team_vec_env
-from sb3_emix.cli import main
-from sb3_emix.presets import load_preset_file
-from sb3_emix.run import RunSummary
+from sb3_emix.zoo.cli import main
+from sb3_emix.zoo.presets import load_preset_file
+from sb3_emix.zoo.run import RunSummary
 
 hub = pytest.importorskip("huggingface_hub", reason='the hub extra (pip install -e ".[hub]")')
-from sb3_emix.hub import load_from_hub  # noqa: E402
+from sb3_emix.zoo.hub import load_from_hub  # noqa: E402
 
 ENV_KWARGS = '{"N": 3, "local_ratio": 0.0, "max_cycles": 5, "continuous_actions": false}'
 REPO = "someone/emix-spread"

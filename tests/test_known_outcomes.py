@@ -48,7 +48,7 @@ from stable_baselines3.common.vec_env import VecMonitor
 
 from sb3_emix import EMIX, make_team_vec_env
 from sb3_emix.evaluation import evaluate_team
-from sb3_emix.presets import METHODS, build_team_env, get_preset, make_env
+from sb3_emix.zoo.presets import METHODS, build_team_env, get_preset, make_env
 
 # The presets anneal epsilon over 2000 steps. The climbing game is read when epsilon reaches
 # 0.01 (QMIX can still be miscoordinated at 1000 steps, see above); the penalty game, where every

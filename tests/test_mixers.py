@@ -8,7 +8,7 @@ from conftest import toy_model
 from torch import nn
 
 from sb3_emix import EMIX
-from sb3_emix.policies import MIXERS, Mixer, VDNMixer
+from sb3_emix.mixers import MIXERS, Mixer, VDNMixer
 
 
 class WeightedSumMixer(Mixer):
@@ -52,7 +52,7 @@ def test_a_mixer_class_in_policy_kwargs_gets_its_kwargs():
 def test_bad_mixers_get_clear_errors():
     with pytest.raises(ValueError, match="mixer must be one of"):
         toy_model(mixer="nope")
-    with pytest.raises(TypeError, match="subclass of sb3_emix.policies.Mixer"):
+    with pytest.raises(TypeError, match="subclass of sb3_emix.mixers.Mixer"):
         toy_model(policy_kwargs=dict(mixer_class=nn.Linear))
     with pytest.raises(ValueError, match="VDN.*no parameters.*n_target_mixers=1"):
         toy_model(mixer="vdn", beta=0.0, n_target_mixers=2)

@@ -14,7 +14,7 @@ from toy_env import ToyEnv
 from sb3_emix.agents import PackedSequences, RNNAgent
 from sb3_emix.buffers import EpisodeBatch
 from sb3_emix.loss import emix_loss
-from sb3_emix.presets import METHODS
+from sb3_emix.zoo.presets import METHODS
 
 LENGTHS = [[7, 3, 7, 1, 5, 2], [4], [3, 3, 3], [1, 1]]
 

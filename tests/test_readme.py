@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from sb3_emix.cli import build_parser
-from sb3_emix.presets import PRESETS
+from sb3_emix.zoo.cli import build_parser
+from sb3_emix.zoo.presets import PRESETS
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 USAGE = Path(__file__).resolve().parent.parent / "docs" / "usage.md"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import warnings
 
 import imageio.v3 as iio
 import numpy as np
@@ -12,10 +11,10 @@ from conftest import spread_env
 from toy_env import ToyEnv
 
 from sb3_emix import EMIX, make_team_vec_env
-from sb3_emix.cli import main
-from sb3_emix.compare import compare, comparison_table, scores_from_run_folders
-from sb3_emix.marl_eval import environment_name
-from sb3_emix.record import RecordError, _captioned, record
+from sb3_emix.zoo.cli import main
+from sb3_emix.zoo.compare import compare, comparison_table, scores_from_run_folders
+from sb3_emix.zoo.marl_eval import environment_name
+from sb3_emix.zoo.record import RecordError, _captioned, record
 
 
 def spread_model(tmp_path):
@@ -203,19 +202,18 @@ def test_compare_refuses_folders_that_are_not_runs_or_mix_tasks(tmp_path, capsys
 
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory):
-    """Two seeds of QMIX and of EMIX on 5-step simple_spread: two evaluations each, no gradient step."""
+    """
+    Two seeds of QMIX and of EMIX on 5-step simple_spread: two evaluations each, the first before
+    the first gradient step (200 episodes) and the second after 200 of them.
+    """
     root = tmp_path_factory.mktemp("runs")
     folders = []
     for method, seed in (("QMIX", 0), ("QMIX", 1), ("EMIX", 0), ("EMIX", 1)):
         folder = root / f"{method}{seed}"
         argv = ["train", "--preset", "simple_spread", "--env-kwargs", '{"max_cycles": 5}', "--timesteps", "2000"]
-        argv += ["--n-envs", "4", "--eval-episodes", "3", "--learning-starts", "1000000", "--no-gif"]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # no gradient step is wanted here
-            assert (
-                main([*argv, "--method", method, "--seed", str(seed), "--no-overlap-learning", "--output", str(folder)])
-                == 0
-            )
+        argv += ["--n-envs", "4", "--eval-episodes", "3", "--learning-starts", "200", "--batch-size", "4", "--no-gif"]
+        argv += ["--method", method, "--seed", str(seed), "--no-overlap-learning", "--output", str(folder)]
+        assert main(argv) == 0
         folders.append(folder)
     return folders
 

@@ -16,7 +16,7 @@ from conftest import toy_model
 from toy_env import ToyEnv
 
 from sb3_emix.buffers import EpisodeBatch
-from sb3_emix.policies import SURPRISE_UPDATES
+from sb3_emix.surprise import SURPRISE_UPDATES
 
 B, T, N = 5, 6, 3
 LENGTHS = [6, 4, 6, 2, 5]
@@ -107,7 +107,7 @@ def reference_loss(model, batch: EpisodeBatch) -> th.Tensor:
         return out
 
     def mix(mixer, head: int, qs: list, s: th.Tensor) -> th.Tensor:
-        if policy.mixer_name == "vdn":
+        if policy.mixer_kind == "vdn":
             return sum(qs)
 
         def lin(layer, x):

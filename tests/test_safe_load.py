@@ -117,7 +117,7 @@ def test_a_model_without_the_plain_record_is_refused_by_a_safe_load(saved, tmp_p
 
 def test_load_from_hub_never_unpickles(saved, tmp_path, monkeypatch):
     hub = pytest.importorskip("huggingface_hub")
-    from sb3_emix.hub import load_from_hub
+    from sb3_emix.zoo.hub import load_from_hub
 
     path, _ = saved
     marker = tmp_path / "ran"

@@ -18,7 +18,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from sb3_emix import EMIX
 from sb3_emix.envs import SMAXVecEnv, smax
 from sb3_emix.envs.smax import draw_battle
-from sb3_emix.record import record
+from sb3_emix.zoo.record import record
 
 N_ENVS = 2
 SMALL = dict(
@@ -186,7 +186,7 @@ def test_a_greedy_battle_is_recorded_as_a_gif(env, tmp_path):
 
 def test_the_cli_trains_evaluates_and_records_smax_with_win_rates_and_overlapped_learning(tmp_path, capfd):
     pytest.importorskip("jaxmarl")
-    from sb3_emix.cli import main
+    from sb3_emix.zoo.cli import main
 
     run = tmp_path / "run"
     env_args = ["--preset", "smax-3m", "--env-kwargs", '{"n_envs": 2}']
@@ -215,7 +215,7 @@ def test_evaluate_team_counts_the_wins_of_the_episodes_it_evaluates(env):
 
 def test_the_smax_presets_feed_the_learner_at_least_the_anchors_transitions_per_env_step():
     pytest.importorskip("jaxmarl")
-    from sb3_emix.presets import SMAX_REPLAY_RATIO, build_team_env, get_preset
+    from sb3_emix.zoo.presets import SMAX_REPLAY_RATIO, build_team_env, get_preset
 
     preset = get_preset("smax-3m")
     small = {"policy_kwargs": SMALL["policy_kwargs"], "device": "cpu"}

@@ -13,7 +13,7 @@ from conftest import toy_model
 from stable_baselines3.common.logger import configure
 from toy_env import ToyEnv
 
-from sb3_emix.presets import SMAX_MAPS, SMAX_REPLAY_RATIO, get_preset
+from sb3_emix.zoo.presets import SMAX_MAPS, SMAX_REPLAY_RATIO, get_preset
 
 SMAX_CADENCE_KEYS = ("train_freq", "gradient_steps", "batch_size")
 

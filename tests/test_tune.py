@@ -20,10 +20,10 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from sb3_emix import cli
-from sb3_emix.cli import main
-from sb3_emix.presets import METHODS, get_preset, load_preset_file
-from sb3_emix.tune import (
+from sb3_emix.zoo import cli
+from sb3_emix.zoo.cli import main
+from sb3_emix.zoo.presets import METHODS, get_preset, load_preset_file
+from sb3_emix.zoo.tune import (
     PRUNERS,
     SAMPLERS,
     SEARCH_SPACES,
@@ -33,8 +33,8 @@ from sb3_emix.tune import (
     optimize,
     trial_model_kwargs,
 )
-from sb3_emix.tune.space import EMIX_DEFAULTS
-from sb3_emix.tune.study import retry_dead_trials
+from sb3_emix.zoo.tune.space import EMIX_DEFAULTS
+from sb3_emix.zoo.tune.study import retry_dead_trials
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
@@ -48,7 +48,7 @@ optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 def tune_worker(*args: str) -> subprocess.Popen:
     """``sb3-emix tune`` in a process of its own, as a worker on another machine would be."""
-    argv = [sys.executable, "-m", "sb3_emix.cli", "tune", *TINY, *args]
+    argv = [sys.executable, "-m", "sb3_emix.zoo.cli", "tune", *TINY, *args]
     return subprocess.Popen(argv, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -234,7 +234,7 @@ def test_a_resumed_study_continues_its_trial_count(tmp_path):
 def test_a_trial_started_once_the_study_has_its_trials_is_not_run(tmp_path):
     # Two workers that finish a trial at the same moment may each start one more: the trial
     # numbers decide, and the later trial ends without training.
-    from sb3_emix.tune.study import TrialRun, _Objective, _StudyFull
+    from sb3_emix.zoo.tune.study import TrialRun, _Objective, _StudyFull
 
     study = optimize("climbing", n_trials=0, output=tmp_path, **TINY_KWARGS)
     first, second = study.ask(), study.ask()  # the first still running
@@ -380,7 +380,7 @@ def test_intermediate_values_give_each_trial_a_distinct_colour_in_the_lines_and_
     from matplotlib import colormaps
     from matplotlib.colors import to_hex
 
-    from sb3_emix.tune.report import plot_intermediate_values
+    from sb3_emix.zoo.tune.report import plot_intermediate_values
 
     study = optuna.create_study(direction="maximize")
     for value in (1.0, 2.0, 3.0):
@@ -423,7 +423,7 @@ def test_tune_without_optuna_says_how_to_install_it(monkeypatch, capsys):
     import sb3_emix
 
     monkeypatch.setitem(sys.modules, "optuna", None)
-    for name in [m for m in sys.modules if m.startswith("sb3_emix.tune")]:
+    for name in [m for m in sys.modules if m.startswith("sb3_emix.zoo.tune")]:
         monkeypatch.delitem(sys.modules, name)
     monkeypatch.delattr(sb3_emix, "tune")  # else the import finds the package's attribute
     assert main(["tune"]) == 2
@@ -440,7 +440,7 @@ def test_the_command_line_offers_the_modules_samplers_pruners_and_methods():
 def test_open_storage_retries_the_table_creation_race_of_workers_started_together(tmp_path):
     url = f"sqlite:///{tmp_path / 'race.db'}"
     # Each process imports, says so, and opens the storage when released: all at the same moment.
-    script = "import sys\nfrom sb3_emix.tune import open_storage\nprint(flush=True)\nsys.stdin.readline()\n"
+    script = "import sys\nfrom sb3_emix.zoo.tune import open_storage\nprint(flush=True)\nsys.stdin.readline()\n"
     script += f"open_storage({url!r})"
     pipes = dict(stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     processes = [subprocess.Popen([sys.executable, "-c", script], env=ENV, **pipes) for _ in range(6)]
@@ -456,7 +456,7 @@ def test_open_storage_retries_the_table_creation_race_of_workers_started_togethe
 POP_QUEUED = """
 import json, sys, warnings
 import optuna
-from sb3_emix.tune import open_storage
+from sb3_emix.zoo.tune import open_storage
 warnings.simplefilter("ignore")
 optuna.logging.set_verbosity(optuna.logging.ERROR)
 study = optuna.load_study(study_name="queue", storage=open_storage(sys.argv[1]))
@@ -605,8 +605,8 @@ def test_tune_trials_take_their_gradient_steps_in_a_learner_process_where_each_h
 
 
 def test_each_complete_trial_writes_a_run_summary_that_compare_reads(tmp_path):
-    from sb3_emix.compare import scores_from_run_folders
-    from sb3_emix.run import RunSummary
+    from sb3_emix.zoo.compare import scores_from_run_folders
+    from sb3_emix.zoo.run import RunSummary
 
     study = optimize("climbing", n_trials=2, output=tmp_path, study_name="summaries", seed=3, **TINY_KWARGS)
     complete = [t for t in finished(study) if t.state == TrialState.COMPLETE]

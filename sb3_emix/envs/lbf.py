@@ -14,7 +14,7 @@ from sb3_emix.envs._tuple_env import TupleEnvAdapter, import_optional
 
 class LBFParallelEnv(TupleEnvAdapter):
     """
-    Level-Based Foraging with agents ``agent_0 ... agent_{n-1}``.
+    Level-Based Foraging with agents ``agent_0`` to ``agent_{n-1}``.
 
     Each agent receives its own reward; in the ``-coop`` tasks the rewards of a whole episode sum
     to at most 1.0 over the team. An episode is *terminated* when all food has been collected and

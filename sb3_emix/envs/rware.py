@@ -11,7 +11,7 @@ from sb3_emix.envs._tuple_env import TupleEnvAdapter, import_optional
 
 class RwareParallelEnv(TupleEnvAdapter):
     """
-    The Multi-Robot Warehouse with agents ``agent_0 ... agent_{n-1}``.
+    The Multi-Robot Warehouse with agents ``agent_0`` to ``agent_{n-1}``.
 
     Each agent receives its own reward (1 per requested shelf it delivers with the default
     ``RewardType.INDIVIDUAL``). The warehouse has no terminal state: every episode end, whether at

@@ -98,7 +98,7 @@ class SMAXVecEnv(VecEnv):
     ``terminated``, ``TimeLimit.truncated``, and ``won`` (every enemy dead, an ally alive) also as
     SB3's ``is_success``, so ``EvalCallback`` logs the win rate as ``eval/success_rate``.
 
-    Randomness comes from one JAX key, from :meth:`seed` (the next reset's) or fresh entropy:
+    Randomness comes from one JAX key, from ``seed`` (the next reset's) or fresh entropy:
     each reset splits it in two, keeps one half and splits the other into the copies' keys; each
     step does the same, and each copy's step key is split as jaxmarl's own ``step`` splits it
     (one half for the transition, one for the reset of a finished episode).
@@ -255,7 +255,7 @@ class SMAXVecEnv(VecEnv):
         return obs
 
     def reset(self) -> dict[str, np.ndarray]:
-        """Reset every copy, from the key of the last :meth:`seed` call if any."""
+        """Reset every copy, from the key of the last ``seed`` call if any."""
         if self._seeds[0] is not None:
             self._key = self._jax.random.PRNGKey(self._seeds[0])
         self._reset_seeds()

@@ -14,11 +14,12 @@ try:
 except ImportError as error:  # an optional extra: say how to get it instead of a bare ImportError
     # sb3-emix is on no registry yet: the extra installs from a clone (as the envs extra does).
     raise ImportError(
-        'sb3_emix.tune needs Optuna: from a clone of sb3-emix, pip install -e ".[tune]" (or pip install optuna pandas)'
+        "sb3_emix.zoo.tune needs Optuna: from a clone of sb3-emix, "
+        'pip install -e ".[tune]" (or pip install optuna pandas)'
     ) from error
 
-from sb3_emix.tune.report import best_preset, write_reports
-from sb3_emix.tune.space import (
+from sb3_emix.zoo.tune.report import best_preset, write_reports
+from sb3_emix.zoo.tune.space import (
     SEARCH_SPACES,
     TUNABLE_PARAMS,
     SearchSpace,
@@ -27,8 +28,8 @@ from sb3_emix.tune.space import (
     read_search_space_file,
     trial_model_kwargs,
 )
-from sb3_emix.tune.storage import open_storage
-from sb3_emix.tune.study import PRUNERS, SAMPLERS, TrialEvalCallback, counted_trials, optimize
+from sb3_emix.zoo.tune.storage import open_storage
+from sb3_emix.zoo.tune.study import PRUNERS, SAMPLERS, TrialEvalCallback, counted_trials, optimize
 
 __all__ = [
     "PRUNERS",

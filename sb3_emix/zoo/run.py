@@ -25,8 +25,8 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import EMIX
 from sb3_emix.envs.mpe import mpe2_module_name
-from sb3_emix.presets import build_team_env
 from sb3_emix.utils import atomic_save
+from sb3_emix.zoo.presets import build_team_env, jsonable
 
 SUMMARY_FILE = "summary.json"
 # EMIX arguments that only build the team env around a ParallelEnv: run settings, reported apart.
@@ -102,24 +102,6 @@ def model_settings(model_kwargs: dict[str, Any]) -> dict[str, Any]:
     return {**settings, **model_kwargs}
 
 
-def jsonable(value: Any) -> Any:
-    """
-    Settings as JSON values: classes by their import path, anything else unknown by ``repr``.
-
-    :param value: the settings or a value inside them
-    :return: the JSON-compatible copy
-    """
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, type):
-        return f"{value.__module__}.{value.__qualname__}"
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return repr(value)
-
-
 def env_module(spec: str) -> str:
     """
     The module that builds the env of ``spec``: for an mpe2 task named without its version, the
@@ -138,7 +120,7 @@ class RunSummary:
     """
     ``summary.json`` of a run folder: what ran, how, and its greedy evaluations before and after.
 
-    :param method: the paper's name for the settings (:func:`~sb3_emix.presets.method_name`)
+    :param method: the paper's name for the settings (:func:`~sb3_emix.zoo.presets.method_name`)
     :param preset: the preset's name (``None`` for ``--env`` alone)
     :param env: the env spec
     :param timesteps: joint env steps trained (the budget)
@@ -357,7 +339,7 @@ class StopAtTimesteps(BaseCallback):
 class RunProgressBar(ProgressBarCallback):
     """
     SB3's progress bar, over a run of several ``learn`` calls: one bar from the step the run
-    starts at to its budget, closed by :meth:`close`.
+    starts at to its budget, closed by :meth:`~RunProgressBar.close`.
 
     :param start: the step the run starts at (a resumed run's checkpoint)
     :param total: the run's budget in joint steps
@@ -389,7 +371,7 @@ class TimedEvalCallback(EvalCallback):
     """
     SB3's ``EvalCallback`` that also keeps, as ``elapsed_s`` in ``evaluations.npz``, the seconds
     of training (since it first saw ``learn`` begin, earlier evaluations included) at which each
-    evaluation started: marl-eval's ``elapsed_time`` (:mod:`sb3_emix.marl_eval`). With ``seed``,
+    evaluation started: marl-eval's ``elapsed_time`` (:mod:`sb3_emix.zoo.marl_eval`). With ``seed``,
     every evaluation plays the same episodes, whatever the evaluations before it played.
 
     :param args: ``EvalCallback``'s arguments

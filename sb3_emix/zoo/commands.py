@@ -1,8 +1,9 @@
-"""The commands of ``sb3-emix``: what each does once :mod:`sb3_emix.cli` has parsed its arguments."""
+"""The commands of ``sb3-emix``: what each does once :mod:`sb3_emix.zoo.cli` has parsed its arguments."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import importlib.util
@@ -14,6 +15,7 @@ import shlex
 import sys
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any, NamedTuple
@@ -22,10 +24,13 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.logger import Logger, configure, make_output_format
 from stable_baselines3.common.utils import get_device, get_latest_run_id
-from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.arguments import NoGradientStepWarning, no_gradient_step_message
-from sb3_emix.compare import (
+from sb3_emix.emix import EMIX
+from sb3_emix.evaluation import TeamEvaluation, evaluate_team
+from sb3_emix.utils import atomic_save
+from sb3_emix.vec_env import team_env_settings
+from sb3_emix.zoo.compare import (
     check_two_runs_per_method,
     compare,
     comparison_table,
@@ -33,28 +38,28 @@ from sb3_emix.compare import (
     read_run_folders,
     scores_from_run_folders,
 )
-from sb3_emix.emix import EMIX
-from sb3_emix.evaluation import TeamEvaluation, evaluate_team
-from sb3_emix.marl_eval import RUN_FOLDER_VALUES, run_from_folder, write_marl_eval
-from sb3_emix.plotting import plot_learning_curve
-from sb3_emix.presets import (
+from sb3_emix.zoo.marl_eval import RUN_FOLDER_VALUES, run_from_folder, write_marl_eval
+from sb3_emix.zoo.plotting import plot_learning_curve
+from sb3_emix.zoo.presets import (
     DEFAULT_TIMESTEPS,
     METHODS,
     PRESETS,
     build_team_env,
     builds_copies,
     get_preset,
+    jsonable,
     load_preset_file,
     make_env,
     method_name,
 )
-from sb3_emix.record import RecordError, record
-from sb3_emix.run import (
+from sb3_emix.zoo.record import RecordError, record
+from sb3_emix.zoo.run import (
     FAILED_FILE,
     REPLAY_BUFFER_FILE,
     SUMMARY_FILE,
     UNTRAINED_FILE,
     ReplacedRun,
+    Run,
     RunProgressBar,
     RunSummary,
     StopAtTimesteps,
@@ -62,14 +67,11 @@ from sb3_emix.run import (
     build_run,
     env_module,
     is_run_folder,
-    jsonable,
     merge_evaluations,
     merge_progress,
     model_settings,
     save_run,
 )
-from sb3_emix.utils import atomic_save
-from sb3_emix.vec_env import team_env_settings
 
 DEFAULT_PRESET = "simple_spread"
 
@@ -123,20 +125,11 @@ def _resolve_env(args: argparse.Namespace) -> tuple[dict[str, Any] | None, str, 
     return preset, preset["env"], {**preset["env_kwargs"], **env_kwargs}
 
 
-def _build_env(spec: str, env_kwargs: dict[str, Any]) -> Any:
-    """:func:`make_env` (a team VecEnv too), with the user's mistakes turned into :class:`CLIError`."""
+@contextlib.contextmanager
+def _env_errors(spec: str, env_kwargs: dict[str, Any]) -> Iterator[None]:
+    """Building the env of ``spec``: the user's mistakes (an import, a keyword, a value) become a :class:`CLIError`."""
     try:
-        return make_env(spec, env_kwargs, allow_vec_env=True)
-    except (ImportError, AttributeError, TypeError, ValueError) as error:
-        raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
-
-
-def _build_team_env(
-    spec: str, env_kwargs: dict[str, Any], team_kwargs: dict[str, Any], n_envs: int | None = None, num_cpus: int = 0
-) -> VecEnv:
-    """:func:`build_team_env`, with the user's mistakes turned into :class:`CLIError`."""
-    try:
-        return build_team_env(spec, env_kwargs, n_envs, num_cpus, team_kwargs)
+        yield
     except (ImportError, AttributeError, TypeError, ValueError) as error:
         raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
 
@@ -259,6 +252,48 @@ def train(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
     """:func:`train`, the earlier run of ``--overwrite`` set aside into ``replaced``."""
+    training = _prepare_training(args, replaced)
+    evaluations = _learn_and_evaluate(training, replaced)
+    if isinstance(evaluations, int):  # interrupted: the exit status
+        return evaluations
+    _write_run_folder(training, *evaluations)
+    return 0
+
+
+@dataclasses.dataclass
+class _Training:
+    """What ``train`` prepared: the run's settings, folder, model, loggers and earlier records."""
+
+    args: argparse.Namespace
+    start: float
+    spec: str
+    env_kwargs: dict[str, Any]
+    timesteps: int
+    method: str
+    model_kwargs: dict[str, Any]
+    settings: dict[str, Any]
+    settings_source: str
+    overlap: bool
+    out_dir: Path
+    run: Run
+    earlier: _EarlierRun
+    logger: Logger
+    wandb: ModuleType | None
+    wandb_run: Any
+
+    @property
+    def model(self) -> EMIX:
+        """The model being trained (the resumed one with ``--resume``)."""
+        return self.run.model
+
+    @property
+    def eval_every(self) -> int:
+        """Joint steps between the evaluations (and checkpoints): a tenth of the run, at least 1,000."""
+        return min(max(self.timesteps // 10, 1000), self.timesteps)
+
+
+def _prepare_training(args: argparse.Namespace, replaced: ReplacedRun) -> _Training:
+    """The first step of ``train``: settings, env and model, the run folder, loggers, a resumed run's records."""
     start = time.perf_counter()
     th.set_num_threads(args.threads)
     if args.overwrite and args.resume:
@@ -266,7 +301,6 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
     preset, spec, env_kwargs = _resolve_env(args)
     timesteps = args.timesteps or (preset["timesteps"] if preset else DEFAULT_TIMESTEPS)
     model_kwargs, settings_source = _train_settings(args, preset)
-    team_kwargs = dict(preset["team_kwargs"]) if preset else {}
     overlap = _overlap_learning(args, runs_at_once=1)
     settings = model_settings({**model_kwargs, "seed": args.seed, "device": args.device, "overlap_learning": overlap})
     method = method_name(settings)
@@ -277,25 +311,15 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
     if tensorboard_log and importlib.util.find_spec("tensorboard") is None:
         raise CLIError("logging to TensorBoard needs it installed: pip install tensorboard")
     settings["tensorboard_log"] = tensorboard_log
-    try:
-        run = build_run(
-            spec,
-            env_kwargs,
-            team_kwargs,
-            {**model_kwargs, "overlap_learning": overlap, "tensorboard_log": tensorboard_log},
-            args.seed,
-            args.device,
-            args.n_envs,
-            args.num_cpus,
-            verbose=1,
-        )
-    except (ImportError, AttributeError, TypeError, ValueError) as error:
-        raise CLIError(f"cannot train on {spec!r} with {env_kwargs}: {error}") from error
-    model, eval_env = run.model, run.eval_env
+    kwargs = {**model_kwargs, "overlap_learning": overlap, "tensorboard_log": tensorboard_log}
+    team_kwargs = dict(preset["team_kwargs"]) if preset else {}
+    with _env_errors(spec, env_kwargs):
+        run = build_run(spec, env_kwargs, team_kwargs, kwargs, args.seed, args.device, args.n_envs, args.num_cpus, 1)
     earlier = _EarlierRun()
     if args.resume:
         model, earlier = _resume(args, out_dir, run)
         model.tensorboard_log = tensorboard_log
+        run = run._replace(model=model)
         print(f"Resumed {out_dir} at {model.num_timesteps:,} of {timesteps:,} steps")
     elif args.overwrite and is_run_folder(out_dir):
         replaced.set_aside(out_dir)
@@ -307,20 +331,32 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
         config = jsonable({**settings, "method": method, "preset": _preset_name(args), "timesteps": timesteps})
         wandb_run = _start_wandb(wandb, args.wandb_project, out_dir, tensorboard_folder, config)
     logger = _train_logger(out_dir, tensorboard_folder)
-    model.set_logger(logger)
+    run.model.set_logger(logger)
     if tensorboard_folder is not None:
         print(f"TensorBoard events in {tensorboard_folder} (tensorboard --logdir {tensorboard_log})")
+    return _Training(
+        args, start, spec, env_kwargs, timesteps, method, model_kwargs, settings, settings_source, overlap,
+        out_dir, run, earlier, logger, wandb, wandb_run,
+    )  # fmt: skip
 
-    eval_every = min(max(timesteps // 10, 1000), timesteps)
+
+def _learn_and_evaluate(training: _Training, replaced: ReplacedRun) -> tuple[TeamEvaluation, TeamEvaluation] | int:
+    """
+    The second step of ``train``: the untrained evaluation (a resumed run's own), learning with
+    its evaluations and checkpoints, the trained evaluation.
+
+    :return: the untrained and trained evaluations, or the exit status of an interrupted run
+    """
+    args, model, out_dir = training.args, training.model, training.out_dir
     try:
         # Seeding the resets makes the untrained and trained evaluations play the same episodes.
-        untrained = earlier.untrained
+        untrained = training.earlier.untrained
         if untrained is None:
-            untrained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
+            untrained = evaluate_team(model, training.run.eval_env, args.eval_episodes, args.seed)
             _write_untrained(out_dir, untrained)
         print(f"Untrained greedy {untrained.describe()}")
-        _learn_with_evaluations(model, run, args, out_dir, timesteps, eval_every, replaced, wandb is not None)
-        trained = evaluate_team(model, eval_env, args.eval_episodes, args.seed)
+        _learn_with_evaluations(training, replaced)
+        trained = evaluate_team(model, training.run.eval_env, args.eval_episodes, args.seed)
     except KeyboardInterrupt:
         if replaced.aside is not None:  # no checkpoint of the new run: the earlier one comes back
             replaced.restore()
@@ -328,10 +364,10 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
             model.env.close()
             return 130
         # The earlier segments' records go back in, so that a second --resume still has them.
-        logger.close()
-        merge_progress(earlier.progress, out_dir / "progress.csv")
-        merge_evaluations(earlier.evaluations, out_dir / "evaluations.npz")
-        return _interrupted(args, model, out_dir, timesteps, _last_checkpoint(out_dir))
+        training.logger.close()
+        merge_progress(training.earlier.progress, out_dir / "progress.csv")
+        merge_evaluations(training.earlier.evaluations, out_dir / "evaluations.npz")
+        return _interrupted(args, model, out_dir, training.timesteps, _last_checkpoint(out_dir))
     except (ValueError, FloatingPointError) as error:  # the env's non-finite values, a non-finite loss
         (out_dir / FAILED_FILE).write_text(f"Training stopped at step {model.num_timesteps}: {error}\n")
         model.env.close()
@@ -339,18 +375,23 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
             f"training stopped at step {model.num_timesteps:,}: {error} ({out_dir} is marked failed: {FAILED_FILE})"
         ) from error
     if model.n_updates == 0:
-        message = no_gradient_step_message(model, who=f"A run of {timesteps:,} steps")
+        message = no_gradient_step_message(model, who=f"A run of {training.timesteps:,} steps")
         print(f"{message} (--timesteps, --learning-starts, --batch-size); the trained model is the untrained one.")
+    return untrained, trained
+
+
+def _write_run_folder(training: _Training, untrained: TeamEvaluation, trained: TeamEvaluation) -> None:
+    """The third step of ``train``: the model, its buffer, the merged records, the plot, the GIF and the summary."""
+    args, model, out_dir, earlier = training.args, training.model, training.out_dir, training.earlier
     model.save(out_dir / "model.zip")
     if not args.no_replay_buffer:
         model.save_replay_buffer(out_dir / REPLAY_BUFFER_FILE)
-    logger.close()
+    training.logger.close()
     merge_progress(earlier.progress, out_dir / "progress.csv")
     merge_evaluations(earlier.evaluations, out_dir / "evaluations.npz")
     model.env.close()
-    eval_env.close()
-
-    title = f"{method} on {_run_name(args)} (seed {args.seed})"
+    training.run.eval_env.close()
+    title = f"{training.method} on {_run_name(args)} (seed {args.seed})"
     plot_learning_curve(
         out_dir,
         untrained.return_mean,
@@ -359,12 +400,31 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
         final=trained,
         final_step=model.num_timesteps,
     )
-    gif = None if args.no_gif else _record_run(model, spec, env_kwargs, out_dir, args.seed)
-    summary = RunSummary(
-        method=method,
+    gif = None if args.no_gif else _record_run(model, training.spec, training.env_kwargs, out_dir, args.seed)
+    summary = _run_summary(training, untrained, trained, gif)
+    summary.write(out_dir)
+    if training.wandb_run is not None:
+        scalars = {k: v for k, v in dataclasses.asdict(summary).items() if isinstance(v, int | float)}
+        training.wandb_run.summary.update(scalars)
+        training.wandb_run.finish()
+        training.wandb.tensorboard.unpatch()  # the patch outlives the run: leave later writers in this process alone
+    print(
+        f"Greedy evaluation: untrained {untrained.describe()} -> trained {trained.describe()} after "
+        f"{model.n_updates} gradient steps; wall time {summary.wall_time_s:.1f} s; run folder {out_dir}"
+    )
+
+
+def _run_summary(
+    training: _Training, untrained: TeamEvaluation, trained: TeamEvaluation, gif: Path | None
+) -> RunSummary:
+    """``summary.json`` of a finished run (its wall time counts the earlier segments of a resumed one)."""
+    args, model, earlier = training.args, training.model, training.earlier
+    earlier_wall_time = earlier.summary.wall_time_s if earlier.summary and earlier.summary.wall_time_s else 0
+    return RunSummary(
+        method=training.method,
         preset=_preset_name(args),
-        env=spec,
-        timesteps=timesteps,
+        env=training.spec,
+        timesteps=training.timesteps,
         seed=args.seed,
         untrained_return_mean=untrained.return_mean,
         untrained_return_std=untrained.return_std,
@@ -374,39 +434,28 @@ def _train(args: argparse.Namespace, replaced: ReplacedRun) -> int:
         replay_ratio=round(model.replay_ratio, 3),
         untrained_win_rate=untrained.win_rate,
         trained_win_rate=trained.win_rate,
-        wall_time_s=round(time.perf_counter() - start + (earlier.summary and earlier.summary.wall_time_s or 0), 2),
-        settings_source=settings_source,
-        env_module=env_module(spec),
-        overlap_learning=overlap,
+        wall_time_s=round(time.perf_counter() - training.start + earlier_wall_time, 2),
+        settings_source=training.settings_source,
+        env_module=env_module(training.spec),
+        overlap_learning=training.overlap,
         gif=None if gif is None else gif.name,
         command=shlex.join(["sb3-emix", *(sys.argv[1:] if args.argv is None else args.argv)]),
         settings=jsonable(
             {
-                "env_kwargs": env_kwargs,
-                "model_kwargs": model_kwargs,
-                "model_settings": settings,
+                "env_kwargs": training.env_kwargs,
+                "model_kwargs": training.model_kwargs,
+                "model_settings": training.settings,
                 "team_settings": team_env_settings(model.env),
-                "n_envs": run.train_env.num_envs,
+                "n_envs": training.run.train_env.num_envs,
                 "num_cpus": args.num_cpus,
                 "eval_episodes": args.eval_episodes,
-                "eval_every": eval_every,
+                "eval_every": training.eval_every,
                 "log_interval": args.log_interval,
                 "device": args.device,
                 "threads": args.threads,
             }
         ),
     )
-    summary.write(out_dir)
-    if wandb_run is not None:
-        scalars = {k: v for k, v in dataclasses.asdict(summary).items() if isinstance(v, int | float)}
-        wandb_run.summary.update(scalars)
-        wandb_run.finish()
-        wandb.tensorboard.unpatch()  # the patch outlives the run: leave later writers in this process alone
-    print(
-        f"Greedy evaluation: untrained {untrained.describe()} -> trained {trained.describe()} after "
-        f"{model.n_updates} gradient steps; wall time {summary.wall_time_s:.1f} s; run folder {out_dir}"
-    )
-    return 0
 
 
 class _EarlierRun(NamedTuple):
@@ -519,23 +568,15 @@ def _interrupted(args: argparse.Namespace, model: EMIX, out_dir: Path, timesteps
     return 130
 
 
-def _learn_with_evaluations(
-    model: EMIX,
-    run: Any,
-    args: argparse.Namespace,
-    out_dir: Path,
-    timesteps: int,
-    eval_every: int,
-    replaced: ReplacedRun,
-    with_wandb: bool,
-) -> None:
+def _learn_with_evaluations(training: _Training, replaced: ReplacedRun) -> None:
     """
-    ``learn`` up to ``timesteps`` in segments of about ``eval_every`` steps, each ending with a
+    ``learn`` up to the run's budget in segments of about ``eval_every`` steps, each ending with a
     greedy evaluation, the training episodes restarted (:meth:`EMIX.restart_episodes`) and the run
     saved: ``--resume`` from any checkpoint computes what the uninterrupted run computes.
     """
+    args, model, run, out_dir = training.args, training.model, training.run, training.out_dir
     n_envs = run.train_env.num_envs
-    eval_freq = max(1, eval_every // n_envs)  # EvalCallback counts its calls, one per step of all copies
+    eval_freq = max(1, training.eval_every // n_envs)  # EvalCallback counts its calls, one per step of all copies
     eval_callback = TimedEvalCallback(
         run.eval_env,
         n_eval_episodes=args.eval_episodes,
@@ -546,11 +587,11 @@ def _learn_with_evaluations(
         seed=args.seed,
     )
     eval_callback.n_calls = model.num_timesteps // n_envs
-    progress = RunProgressBar(model.num_timesteps, timesteps)
-    logging = [_wandb_callback()] if with_wandb else []
+    progress = RunProgressBar(model.num_timesteps, training.timesteps)
+    logging = [_wandb_callback()] if training.wandb is not None else []
     if args.resume:
         model.restart_episodes()  # the env reset as the uninterrupted run's was at this step
-    ends = [*range(eval_freq * n_envs, timesteps, eval_freq * n_envs), timesteps]
+    ends = [*range(eval_freq * n_envs, training.timesteps, eval_freq * n_envs), training.timesteps]
     try:
         with warnings.catch_warnings():
             # A segment before the first gradient step is no news: train says it once, at the end.
@@ -575,8 +616,10 @@ def _recording_env(spec: str, env_kwargs: dict[str, Any]) -> Any:
     ParallelEnv built with ``render_mode="rgb_array"``.
     """
     if builds_copies(spec):
-        return _build_team_env(spec, env_kwargs, {}, n_envs=1)
-    probe = _build_env(spec, env_kwargs)
+        with _env_errors(spec, env_kwargs):
+            return build_team_env(spec, env_kwargs, n_envs=1, team_kwargs={})
+    with _env_errors(spec, env_kwargs):
+        probe = make_env(spec, env_kwargs, allow_vec_env=True)
     modes = probe.metadata.get("render_modes", [])
     probe.close()
     if "rgb_array" not in modes:
@@ -670,12 +713,12 @@ def compare_command(args: argparse.Namespace) -> int:
 
 def push_command(args: argparse.Namespace) -> int:
     """
-    ``sb3-emix push``: a run folder to a Hugging Face Hub model repo (:mod:`sb3_emix.hub`).
+    ``sb3-emix push``: a run folder to a Hugging Face Hub model repo (:mod:`sb3_emix.zoo.hub`).
 
     :param args: parsed command line
     :return: exit status
     """
-    from sb3_emix import hub
+    from sb3_emix.zoo import hub
 
     try:
         if args.dry_run:
@@ -713,7 +756,9 @@ def evaluate(args: argparse.Namespace) -> int:
     _, spec, env_kwargs = _resolve_env(args)
     # load() rebuilds the team env as it was for training (reward aggregation, black death) and
     # says which sizes differ when the env is not the one the model was trained on.
-    model = _load_model(args, env=_build_env(spec, env_kwargs))
+    with _env_errors(spec, env_kwargs):
+        env = make_env(spec, env_kwargs, allow_vec_env=True)
+    model = _load_model(args, env=env)
     env = model.get_env()
     result = evaluate_team(model, env, args.episodes, args.seed)
     env.close()
@@ -743,13 +788,13 @@ def _overlap_learning(args: argparse.Namespace, runs_at_once: int) -> bool:
 
 def tune(args: argparse.Namespace) -> int:
     """
-    ``sb3-emix tune``: run, resume or join an Optuna study (:func:`sb3_emix.tune.optimize`).
+    ``sb3-emix tune``: run, resume or join an Optuna study (:func:`sb3_emix.zoo.tune.optimize`).
 
     :param args: parsed command line
     :return: exit status
     """
     try:
-        from sb3_emix import tune as tuning
+        from sb3_emix.zoo import tune as tuning
     except ImportError as error:
         raise CLIError(str(error)) from error
     from optuna.trial import TrialState

@@ -111,3 +111,5 @@ def plot_learning_curve(
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+def brand_new_public_function():
+    pass

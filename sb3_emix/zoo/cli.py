@@ -1,4 +1,4 @@
-"""``sb3-emix``: the command line, parsed here and run by :mod:`sb3_emix.commands`.
+"""``sb3-emix``: the command line, parsed here and run by :mod:`sb3_emix.zoo.commands`.
 
 ``sb3-emix train`` with no options trains on the ``simple_spread`` preset and writes, in
 ``runs/emix_simple_spread_seed0/``: ``model.zip``, ``replay_buffer.pkl``, ``progress.csv`` (SB3's
@@ -14,7 +14,10 @@ from collections.abc import Sequence
 
 import torch as th
 
-from sb3_emix.commands import (
+from sb3_emix.emix import DEFAULT_LOG_INTERVAL
+from sb3_emix.mixers import MIXERS
+from sb3_emix.surprise import SURPRISE_UPDATES
+from sb3_emix.zoo.commands import (
     DEFAULT_PRESET,
     CLIError,
     compare_command,
@@ -25,10 +28,8 @@ from sb3_emix.commands import (
     train,
     tune,
 )
-from sb3_emix.emix import DEFAULT_LOG_INTERVAL
-from sb3_emix.policies import MIXERS, SURPRISE_UPDATES
-from sb3_emix.presets import METHODS
-from sb3_emix.run import model_settings
+from sb3_emix.zoo.presets import METHODS
+from sb3_emix.zoo.run import model_settings
 
 __all__ = ["CLIError", "build_parser", "main"]
 
@@ -55,7 +56,7 @@ def _add_env_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset-file",
         metavar="FILE",
-        help="a preset in a JSON or YAML file, shaped as sb3_emix.presets.PRESETS (e.g. sb3-emix tune's "
+        help="a preset in a JSON or YAML file, shaped as sb3_emix.zoo.presets.PRESETS (e.g. sb3-emix tune's "
         "best_preset.json); instead of --preset",
     )
     parser.add_argument(

@@ -23,10 +23,10 @@ from typing import Any, NamedTuple
 
 from sb3_emix import __version__
 from sb3_emix.emix import EMIX
-from sb3_emix.presets import SMAX_MAPS, save_preset_file, smax_preset
-from sb3_emix.run import SUMMARY_FILE, RunSummary
 from sb3_emix.utils import atomic_save
 from sb3_emix.vec_env import make_team_vec_env
+from sb3_emix.zoo.presets import SMAX_ENV, save_preset_file
+from sb3_emix.zoo.run import SUMMARY_FILE, RunSummary
 
 MODEL_FILE = "model.zip"
 PRESET_FILE = "preset.json"
@@ -145,7 +145,7 @@ def results_of(summary: RunSummary) -> dict[str, Any]:
 
 def preset_of(summary: RunSummary) -> dict[str, Any]:
     """
-    The run's settings as a preset (:data:`~sb3_emix.presets.PRESETS`' shape), which
+    The run's settings as a preset (:data:`~sb3_emix.zoo.presets.PRESETS`' shape), which
     ``sb3-emix train --preset-file`` trains again.
 
     :param summary: the run's summary
@@ -164,7 +164,7 @@ def preset_of(summary: RunSummary) -> dict[str, Any]:
 
 def _tags(summary: RunSummary) -> list[str]:
     # SMAX is JaxMARL's, not a PettingZoo env.
-    framework = ["jaxmarl", "smax"] if summary.env == smax_preset(SMAX_MAPS[0])["env"] else ["pettingzoo"]
+    framework = ["jaxmarl", "smax"] if summary.env == SMAX_ENV else ["pettingzoo"]
     return [*BASE_TAGS, *framework, summary.method, env_name(summary)]
 
 
@@ -193,8 +193,8 @@ def _usage(summary: RunSummary, repo_id: str) -> str:
     env_args = f"{summary.env!r}, {settings.get('env_kwargs', {})!r}" + (f", team_kwargs={team!r}" if team else "")
     return (
         "from sb3_emix.evaluation import evaluate_team\n"
-        "from sb3_emix.hub import load_from_hub\n"
-        "from sb3_emix.presets import build_team_env\n\n"
+        "from sb3_emix.zoo.hub import load_from_hub\n"
+        "from sb3_emix.zoo.presets import build_team_env\n\n"
         f'model = load_from_hub("{repo_id}")\n'
         f"env = build_team_env({env_args})\n"
         "print(evaluate_team(model, env, n_episodes=10, seed=0).describe())\n"

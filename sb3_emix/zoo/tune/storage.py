@@ -13,7 +13,7 @@ import sqlalchemy.engine
 import sqlalchemy.event
 import sqlalchemy.exc
 
-from sb3_emix.tune.space import TuneError
+from sb3_emix.zoo.tune.space import TuneError
 
 # A trial whose worker died is retried at most this often: a setting that kills its worker
 # every time (out of memory) must not cycle forever.

@@ -21,8 +21,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from sb3_emix.run import RunSummary
 from sb3_emix.utils import atomic_save
+from sb3_emix.zoo.run import RunSummary
 
 ABSOLUTE_METRICS = "absolute_metrics"
 # What run_from_folder's values are, for the line that says where the file was written.

@@ -12,18 +12,18 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-from sb3_emix.presets import method_name, save_preset_file
-from sb3_emix.tune.space import trial_model_kwargs
-from sb3_emix.tune.storage import quiet_experimental
+from sb3_emix.zoo.presets import method_name, save_preset_file
+from sb3_emix.zoo.tune.space import trial_model_kwargs
+from sb3_emix.zoo.tune.storage import quiet_experimental
 
 
 def best_preset(study: optuna.Study) -> dict[str, Any]:
     """
-    The best trial's settings as a preset (the shape of :data:`~sb3_emix.presets.PRESETS`, with
+    The best trial's settings as a preset (the shape of :data:`~sb3_emix.zoo.presets.PRESETS`, with
     classes as ``"module:attribute"`` strings), built from what the storage holds, so any
     machine with access to the study can write it.
 
-    :param study: a study run by :func:`optimize`, with at least one complete trial
+    :param study: a study run by :func:`~sb3_emix.zoo.tune.optimize`, with at least one complete trial
     :return: the preset; ``timesteps`` is the per-trial budget the settings were found with
     """
     settings = study.user_attrs["settings"]

@@ -15,8 +15,8 @@ from typing import Any, TypedDict
 
 import numpy as np
 
-from sb3_emix.presets import METHODS
-from sb3_emix.run import RunSummary
+from sb3_emix.zoo.presets import METHODS
+from sb3_emix.zoo.run import RunSummary
 
 # Bootstrap resamples: rliable's examples use 50,000; 2,000 keeps a CLI call to seconds, and the
 # interval ends move by well under 1% of their width past that.
@@ -168,7 +168,7 @@ def read_run_folders(folders: Sequence[str | Path]) -> list[RunSummary]:
     """
     The summaries of ``sb3-emix train`` run folders of one task and one budget.
 
-    :param folders: run folders, each with the ``summary.json`` of :class:`~sb3_emix.run.RunSummary`
+    :param folders: run folders, each with the ``summary.json`` of :class:`~sb3_emix.zoo.run.RunSummary`
         (``sb3-emix train``'s, or a tune trial's)
     :return: one summary per folder, in order
     :raises ValueError: a folder is not a run, or the runs differ in task or budget
@@ -240,7 +240,7 @@ def scores_from_run_folders(folders: Sequence[str | Path]) -> tuple[dict[str, li
     The final greedy scores of ``sb3-emix train`` run folders, grouped by method: the win rate
     (in %) where every run has one (SMAX), the team return otherwise.
 
-    :param folders: run folders, each with the ``summary.json`` of :class:`~sb3_emix.run.RunSummary`
+    :param folders: run folders, each with the ``summary.json`` of :class:`~sb3_emix.zoo.run.RunSummary`
         (``sb3-emix train``'s, or a tune trial's)
     :return: ``{method: [score, ...]}``, the task's name and the metric (``"win rate (%)"`` or
         ``"team return"``)

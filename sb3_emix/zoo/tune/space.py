@@ -14,8 +14,9 @@ import optuna
 from optuna.distributions import BaseDistribution, CategoricalDistribution, FloatDistribution, IntDistribution
 
 from sb3_emix.emix import EMIX
-from sb3_emix.policies import MIXERS, SURPRISE_UPDATES
-from sb3_emix.presets import METHODS, read_data_file
+from sb3_emix.mixers import MIXERS
+from sb3_emix.surprise import SURPRISE_UPDATES
+from sb3_emix.zoo.presets import METHODS, read_data_file
 
 # Hyperparameters a search space may hold. Model ones are EMIX arguments, policy ones go into
 # policy_kwargs; exploration_fraction is SB3 DQN's: exploration_steps = fraction x trial budget,
@@ -192,7 +193,7 @@ def make_search_space(
     ``null``, which drops the parameter (the preset's or EMIX's value is used). Names are those
     of :data:`TUNABLE_PARAMS`.
 
-    :param method: a key of :data:`sb3_emix.presets.METHODS`
+    :param method: a key of :data:`sb3_emix.zoo.presets.METHODS`
     :param overrides: the entries, or the path of a YAML/JSON file holding them
     :return: the checked space
     """
@@ -258,11 +259,11 @@ def trial_model_kwargs(
 ) -> dict[str, Any]:
     """
     The ``EMIX`` keyword arguments of a trial: the preset's, then the method's settings
-    (:data:`~sb3_emix.presets.METHODS`), then the trial's values (policy ones into
+    (:data:`~sb3_emix.zoo.presets.METHODS`), then the trial's values (policy ones into
     ``policy_kwargs``, ``exploration_fraction`` into ``exploration_steps``).
 
     :param base_model_kwargs: the preset's ``model_kwargs``
-    :param method: a key of :data:`~sb3_emix.presets.METHODS`
+    :param method: a key of :data:`~sb3_emix.zoo.presets.METHODS`
     :param params: the trial's sampled and fixed values
     :param timesteps: the trial's budget in joint env steps
     :return: keyword arguments for :class:`~sb3_emix.EMIX`

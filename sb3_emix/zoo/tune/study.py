@@ -17,10 +17,10 @@ from optuna.trial import FrozenTrial, TrialState
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_emix.emix import EMIX
-from sb3_emix.presets import complete_preset, get_preset, make_env, method_name, preset_to_jsonable
-from sb3_emix.run import RunSummary, TimedEvalCallback, build_run, env_module, jsonable
-from sb3_emix.tune.report import write_reports
-from sb3_emix.tune.space import (
+from sb3_emix.zoo.presets import complete_preset, get_preset, jsonable, make_env, method_name
+from sb3_emix.zoo.run import RunSummary, TimedEvalCallback, build_run, env_module
+from sb3_emix.zoo.tune.report import write_reports
+from sb3_emix.zoo.tune.space import (
     EMIX_DEFAULTS,
     SearchSpace,
     TuneError,
@@ -29,7 +29,7 @@ from sb3_emix.tune.space import (
     suggest,
     trial_model_kwargs,
 )
-from sb3_emix.tune.storage import DEFAULT_HEARTBEAT_INTERVAL, open_storage, quiet_experimental, shown_url
+from sb3_emix.zoo.tune.storage import DEFAULT_HEARTBEAT_INTERVAL, open_storage, quiet_experimental, shown_url
 
 SAMPLERS = ("tpe", "random", "grid")
 PRUNERS = ("median", "none")
@@ -336,10 +336,10 @@ def optimize(
     Run (or resume, or join) an Optuna study of ``method`` on ``preset`` until it has
     ``n_trials`` trials, then write its reports (:func:`write_reports`) into ``output``.
 
-    :param preset: a preset name (:data:`~sb3_emix.presets.PRESETS`) or a preset dict, at least
+    :param preset: a preset name (:data:`~sb3_emix.zoo.presets.PRESETS`) or a preset dict, at least
         ``{"env": "module:callable"}``; its ``model_kwargs`` are the settings not searched
     :param method: ``"EMIX"``, ``"QMIX"``, ``"TwinQMIX"`` or ``"VDN"``: the method's settings and
-        its default search space (:data:`SEARCH_SPACES`)
+        its default search space (:data:`~sb3_emix.zoo.tune.space.SEARCH_SPACES`)
     :param search_space: entries laid over the default space, or a YAML/JSON file of them
         (:func:`make_search_space`)
     :param timesteps: joint env steps per trial (default: the preset's)
@@ -403,7 +403,7 @@ def optimize(
     }
     try:
         # Stored with the study, so that every worker (and the best preset) reads the same.
-        settings = json.loads(json.dumps(preset_to_jsonable(settings)))
+        settings = json.loads(json.dumps(jsonable(settings, strict=True)))
     except TypeError as error:
         raise TuneError(f"the preset's settings must be JSON values or classes to be stored: {error}") from error
     try:
