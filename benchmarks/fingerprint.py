@@ -37,6 +37,7 @@ def main() -> None:
 
     import sb3_emix
     from sb3_emix import EMIX
+
     try:
         from sb3_emix.zoo.presets import get_preset, make_env
     except ImportError:  # a tree from before the library and the zoo were apart
