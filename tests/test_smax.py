@@ -187,9 +187,15 @@ def test_a_greedy_battle_is_recorded_as_a_gif(env, tmp_path):
 def test_the_cli_trains_evaluates_and_records_smax_with_win_rates_and_overlapped_learning(tmp_path, capfd):
     pytest.importorskip("jaxmarl")
     from sb3_emix.zoo.cli import main
+    from sb3_emix.zoo.presets import get_preset, save_preset_file
 
     run = tmp_path / "run"
-    env_args = ["--preset", "smax-3m", "--env-kwargs", '{"n_envs": 2}']
+    # smax-3m's settings but a gradient step after every 4 episodes, so that 600 steps take some
+    # (the preset's first waits for 64); a preset file's train_freq list is SB3's tuple.
+    preset = {**get_preset("smax-3m"), "env_kwargs": {"map_name": "3m", "n_envs": 2}}
+    preset["model_kwargs"] = {**preset["model_kwargs"], "train_freq": (4, "episode"), "gradient_steps": 2}
+    save_preset_file(preset, tmp_path / "smax-3m-small.json")
+    env_args = ["--preset-file", str(tmp_path / "smax-3m-small.json")]
     small = ["--learning-starts", "2", "--batch-size", "2", "--eval-episodes", "4", "--overlap-learning"]
     assert main(["train", *env_args, "--timesteps", "600", *small, "--output", str(run)]) == 0
     summary = json.loads((run / "summary.json").read_text())

@@ -83,6 +83,87 @@ def draw_battle(
     return np.asarray(image)
 
 
+def _batched_smax(env: Any, n_envs: int, state_scale: np.ndarray | None) -> tuple[Any, Any, tuple]:
+    """
+    The jitted reset and step of ``n_envs`` copies of a jaxmarl SMAX env, each returning every
+    output in one packed float32 array, and the shapes of a team view (obs, state, action mask,
+    alive) as reset gives them (traced, not compiled).
+
+    :param env: jaxmarl's ``HeuristicEnemySMAX``
+    :param n_envs: copies stepped together
+    :param state_scale: the world state's scale (``None``: SMAX's own values)
+    :return: ``(reset(key), step(key, states, actions), view shapes)``
+    """
+    import jax
+    import jax.numpy as jnp
+
+    agents, n_allies = list(env.agents), env.num_allies
+    scale = None if state_scale is None else jnp.asarray(state_scale)
+
+    def team_view(obs: dict, state: Any) -> tuple:
+        avail = env.get_avail_actions(state)
+        return (
+            jnp.stack([obs[a] for a in agents]),
+            # SMAX's cooldowns keep falling below 0 once the weapon is ready: 0 is "ready".
+            obs["world_state"] if scale is None else jnp.maximum(obs["world_state"] * scale, 0.0),
+            jnp.stack([avail[a] for a in agents]),
+            state.state.unit_alive[:n_allies],
+        )
+
+    def reset_one(key: Any) -> tuple:
+        obs, state = env.reset(key)
+        # Reset's scalars are weakly typed, a step's are not: cast, or the first step
+        # would compile once more for the states it returns.
+        state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), state)
+        return state, team_view(obs, state)
+
+    def step_one(key: Any, state: Any, actions: Any) -> tuple:
+        # jaxmarl's MultiAgentEnv.step, keeping the terminal observation it discards.
+        key_step, key_reset = jax.random.split(key)
+        obs_st, state_st, rewards, dones, _ = env.step_env(key_step, state, dict(zip(agents, actions)))
+        obs_re, state_re = env.reset(key_reset)
+        done = dones["__all__"]
+        state_next = jax.tree.map(lambda x, y: jax.lax.select(done, x, y), state_re, state_st)
+        obs_next = jax.tree.map(lambda x, y: jax.lax.select(done, x, y), obs_re, obs_st)
+        alive = state_st.state.unit_alive
+        allies_left, enemies_left = alive[:n_allies].any(), alive[n_allies:].any()
+        battle_over = ~allies_left | ~enemies_left
+        return (
+            state_next,
+            team_view(obs_next, state_next),
+            team_view(obs_st, state_st),
+            rewards[agents[0]],
+            done,
+            battle_over,
+            ~enemies_left & allies_left,
+        )
+
+    def copy_keys(key: Any) -> tuple:
+        # The env's next key and one key per copy. Split inside the jitted call: the same
+        # numbers as splitting outside, without two more dispatches per step.
+        key, sub = jax.random.split(key)
+        return key, jax.random.split(sub, n_envs)
+
+    def packed(*parts: Any) -> Any:
+        # Every output in one float32 array [n_envs, width] (exact for SMAX's float32
+        # observations and rewards and its 0/1 flags): one transfer to numpy a step, not twelve.
+        return jnp.concatenate([x.reshape(n_envs, -1).astype(jnp.float32) for x in parts], axis=1)
+
+    def reset_all(key: Any) -> tuple:
+        key, keys = copy_keys(key)
+        states, view = jax.vmap(reset_one)(keys)
+        return key, states, packed(*view)
+
+    def step_all(key: Any, states: Any, actions: Any) -> tuple:
+        key, keys = copy_keys(key)
+        states, view, terminal_view, *flags = jax.vmap(step_one)(keys, states, actions)
+        # flags: reward, done, battle over, won
+        return key, states, packed(*view, *terminal_view, *flags)
+
+    shapes = jax.eval_shape(lambda key: jax.vmap(reset_one)(copy_keys(key)[1])[1], jax.random.PRNGKey(0))
+    return jax.jit(reset_all), jax.jit(step_all), shapes
+
+
 class SMAXVecEnv(VecEnv):
     """
     ``n_envs`` copies of one SMAX map against the heuristic enemies, as a team VecEnv.
@@ -133,8 +214,7 @@ class SMAXVecEnv(VecEnv):
         self.map_name, self.env_kwargs = map_name, dict(env_kwargs)
         env = HeuristicEnemySMAX(scenario=smax_env.map_name_to_scenario(map_name), **env_kwargs)
         self.smax = env
-        agents, n_allies = list(env.agents), env.num_allies
-        self.n_agents = len(agents)
+        self.n_agents = len(env.agents)
         # SMAX checks its time limit before counting the step: an episode lasts up to max_steps + 1.
         self.max_episode_steps = int(env.max_steps) + 1
         self.reward_scale = SMAC_MAX_RETURN / (1.0 + float(env._env.won_battle_bonus))
@@ -142,75 +222,12 @@ class SMAXVecEnv(VecEnv):
         # reward is already the team's.
         self.black_death, self.reward_aggregation = True, "sum"
         self.state_scale = self._state_scale(env) if normalize_state else None
-        scale = None if self.state_scale is None else jnp.asarray(self.state_scale)
 
-        def team_view(obs: dict, state: Any) -> tuple:
-            avail = env.get_avail_actions(state)
-            return (
-                jnp.stack([obs[a] for a in agents]),
-                # SMAX's cooldowns keep falling below 0 once the weapon is ready: 0 is "ready".
-                obs["world_state"] if scale is None else jnp.maximum(obs["world_state"] * scale, 0.0),
-                jnp.stack([avail[a] for a in agents]),
-                state.state.unit_alive[:n_allies],
-            )
-
-        def reset_one(key: Any) -> tuple:
-            obs, state = env.reset(key)
-            # Reset's scalars are weakly typed, a step's are not: cast, or the first step
-            # would compile once more for the states it returns.
-            state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), state)
-            return state, team_view(obs, state)
-
-        def step_one(key: Any, state: Any, actions: Any) -> tuple:
-            # jaxmarl's MultiAgentEnv.step, keeping the terminal observation it discards.
-            key_step, key_reset = jax.random.split(key)
-            obs_st, state_st, rewards, dones, _ = env.step_env(key_step, state, dict(zip(agents, actions)))
-            obs_re, state_re = env.reset(key_reset)
-            done = dones["__all__"]
-            state_next = jax.tree.map(lambda x, y: jax.lax.select(done, x, y), state_re, state_st)
-            obs_next = jax.tree.map(lambda x, y: jax.lax.select(done, x, y), obs_re, obs_st)
-            alive = state_st.state.unit_alive
-            allies_left, enemies_left = alive[:n_allies].any(), alive[n_allies:].any()
-            battle_over = ~allies_left | ~enemies_left
-            return (
-                state_next,
-                team_view(obs_next, state_next),
-                team_view(obs_st, state_st),
-                rewards[agents[0]],
-                done,
-                battle_over,
-                ~enemies_left & allies_left,
-            )
-
-        def copy_keys(key: Any) -> tuple:
-            # The env's next key and one key per copy. Split inside the jitted call: the same
-            # numbers as splitting outside, without two more dispatches per step.
-            key, sub = jax.random.split(key)
-            return key, jax.random.split(sub, n_envs)
-
-        def packed(*parts: Any) -> Any:
-            # Every output in one float32 array [n_envs, width] (exact for SMAX's float32
-            # observations and rewards and its 0/1 flags): one transfer to numpy a step, not twelve.
-            return jnp.concatenate([x.reshape(n_envs, -1).astype(jnp.float32) for x in parts], axis=1)
-
-        def reset_all(key: Any) -> tuple:
-            key, keys = copy_keys(key)
-            states, view = jax.vmap(reset_one)(keys)
-            return key, states, packed(*view)
-
-        def step_all(key: Any, states: Any, actions: Any) -> tuple:
-            key, keys = copy_keys(key)
-            states, view, terminal_view, *flags = jax.vmap(step_one)(keys, states, actions)
-            # flags: reward, done, battle over, won
-            return key, states, packed(*view, *terminal_view, *flags)
-
-        self._reset = jax.jit(reset_all)
-        self._step = jax.jit(step_all)
+        self._reset, self._step, view_shapes = _batched_smax(env, n_envs, self.state_scale)
         self._key = jax.random.PRNGKey(np.random.SeedSequence().generate_state(1)[0])
         self._states: Any = None
         self._actions: np.ndarray | None = None
-        # The sizes, from the shapes reset gives (traced, not compiled).
-        obs, state, avail, alive = jax.eval_shape(lambda key: jax.vmap(reset_one)(copy_keys(key)[1])[1], self._key)
+        obs, state, avail, alive = view_shapes
         obs_dim, state_dim, n_actions = obs.shape[-1], state.shape[-1], avail.shape[-1]
         self.obs_dim = obs_dim
         # Where each observation part lies in a packed view, in team_view's order.

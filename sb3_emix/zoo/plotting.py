@@ -111,5 +111,3 @@ def plot_learning_curve(
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
-def brand_new_public_function():
-    pass

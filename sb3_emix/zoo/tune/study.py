@@ -310,6 +310,90 @@ def _check_study_settings(study: optuna.Study, settings: dict[str, Any]) -> None
         )
 
 
+def _resolve_preset(preset: str | Mapping[str, Any], preset_name: str | None) -> tuple[str, dict[str, Any], str | None]:
+    """A study's preset (a name or a dict) as its task's name, the completed preset and the name trials record."""
+    if isinstance(preset, str):
+        try:
+            return preset, get_preset(preset), preset_name or preset
+        except KeyError as error:
+            raise TuneError(error.args[0]) from error
+    completed = complete_preset(dict(preset))
+    return str(completed["env"]).rsplit(":", 1)[-1], completed, preset_name
+
+
+def _study_settings(
+    preset: dict[str, Any],
+    method: str,
+    space: SearchSpace,
+    timesteps: int,
+    n_evaluations: int,
+    eval_episodes: int,
+    seed: int,
+) -> dict[str, Any]:
+    """
+    What every worker of a study must share, as the JSON stored with the study, once the
+    preset's env has been built once (rather than fail every trial on it).
+    """
+    settings = {
+        "env": preset["env"],
+        "env_kwargs": preset["env_kwargs"],
+        "team_kwargs": preset["team_kwargs"],
+        "model_kwargs": preset["model_kwargs"],
+        "method": method,
+        "search_space": search_space_to_jsonable(space),
+        "timesteps": timesteps,
+        "n_evaluations": n_evaluations,
+        "eval_episodes": eval_episodes,
+        "seed": seed,
+        "emix_defaults": EMIX_DEFAULTS,
+    }
+    try:
+        settings = json.loads(json.dumps(jsonable(settings, strict=True)))
+    except TypeError as error:
+        raise TuneError(f"the preset's settings must be JSON values or classes to be stored: {error}") from error
+    try:
+        make_env(preset["env"], preset["env_kwargs"]).close()
+    except (ImportError, AttributeError, TypeError, ValueError) as error:
+        raise TuneError(f"cannot build env {preset['env']!r} with {preset['env_kwargs']}: {error}") from error
+    return settings
+
+
+def _run_trials(
+    study: optuna.Study,
+    objective: _Objective,
+    n_jobs: int,
+    timeout: float | None,
+    heartbeat_interval: int,
+    show_progress_bar: bool,
+) -> None:
+    """Run trials until the study has its ``n_trials`` (dead workers' trials retried) or ``timeout`` passes."""
+    n_trials, start = objective.run.n_trials, time.perf_counter()
+    # A trial of a worker that died before this one started is retried now, not after a trial.
+    with quiet_experimental():
+        optuna.storages.fail_stale_trials(study)
+    while True:
+        remaining = n_trials - counted_trials(study)
+        left = None if timeout is None else timeout - (time.perf_counter() - start)
+        if left is not None and left <= 0:
+            return
+        if remaining > 0:
+            with quiet_experimental():
+                study.optimize(
+                    objective,
+                    n_trials=remaining,
+                    timeout=left,
+                    n_jobs=n_jobs,
+                    catch=(*TRIAL_ERRORS, _StudyFull),
+                    callbacks=[_StopAtNTrials(n_trials)],
+                    gc_after_trial=True,
+                    show_progress_bar=show_progress_bar,
+                )
+        # A dead worker's trial counts as running until its heartbeat goes stale: wait for that,
+        # then run the retry the storage queues (or leave it to a live worker that takes it first).
+        if not retry_dead_trials(study, n_trials, heartbeat_interval):
+            return
+
+
 def optimize(
     preset: str | Mapping[str, Any] = "simple_spread",
     method: str = "EMIX",
@@ -336,15 +420,12 @@ def optimize(
     Run (or resume, or join) an Optuna study of ``method`` on ``preset`` until it has
     ``n_trials`` trials, then write its reports (:func:`write_reports`) into ``output``.
 
-    :param preset: a preset name (:data:`~sb3_emix.zoo.presets.PRESETS`) or a preset dict, at least
-        ``{"env": "module:callable"}``; its ``model_kwargs`` are the settings not searched
-    :param method: ``"EMIX"``, ``"QMIX"``, ``"TwinQMIX"`` or ``"VDN"``: the method's settings and
-        its default search space (:data:`~sb3_emix.zoo.tune.space.SEARCH_SPACES`)
-    :param search_space: entries laid over the default space, or a YAML/JSON file of them
-        (:func:`make_search_space`)
+    :param preset: a preset name or dict (at least ``{"env": "module:callable"}``): its settings not searched
+    :param method: a method of :data:`~sb3_emix.zoo.presets.METHODS`: its settings and default search
+        space (:data:`~sb3_emix.zoo.tune.space.SEARCH_SPACES`)
+    :param search_space: entries laid over the default space, or a YAML/JSON file (:func:`make_search_space`)
     :param timesteps: joint env steps per trial (default: the preset's)
-    :param n_trials: trials the study should have in total (complete, pruned or running); a
-        resumed study runs only the rest, and several workers share them
+    :param n_trials: trials the study should have in all (complete, pruned or running), shared by its workers
     :param n_jobs: trials run at once in this process (threads, as ``Study.optimize``)
     :param timeout: stop starting trials after this many seconds (``None``: no limit)
     :param seed: seed of every trial's model and env (and of the sampler, mixed per worker)
@@ -353,34 +434,20 @@ def optimize(
     :param storage: SQLAlchemy URL of the study's database (default: ``study.db`` in ``output``)
     :param study_name: the study's name in the storage (default ``<method>_<preset>``)
     :param output: folder for the reports (default ``runs/tune_<study_name>``)
-    :param n_evaluations: greedy evaluations per trial, reported to the pruner; the last is the
-        trial's value
+    :param n_evaluations: greedy evaluations per trial, reported to the pruner; the last is its value
     :param eval_episodes: episodes per evaluation
-    :param heartbeat_interval: seconds between heartbeats; a trial silent for twice this is
-        retried by the next worker that starts a trial
+    :param heartbeat_interval: seconds between heartbeats; a trial silent for twice this is retried
     :param device: torch device of the trials
-    :param overlap_learning: each trial takes its gradient steps in a learner process
-        (``EMIX(overlap_learning=True)``, CPU only): more steps per second where the machine has
-        two cores per trial at once (docs/performance.md). Off by default, as in :class:`~sb3_emix.EMIX`:
-        the calling script must guard its entry point (``if __name__ == "__main__":``);
-        ``sb3-emix tune`` turns it on where the cores allow
+    :param overlap_learning: trials learn in a learner process (the calling script must guard its entry point)
     :param show_progress_bar: show Optuna's progress bar of trials
-    :param preset_name: the preset's name the trials' ``summary.json`` record (default: ``preset``
-        when it is a name, else ``None``), as ``sb3-emix train`` records it, so that ``sb3-emix
-        compare`` takes trials and trained runs of one preset for one task
+    :param preset_name: the preset's name in the trials' ``summary.json`` (default: ``preset`` when a
+        name), so that ``sb3-emix compare`` takes trials and trained runs of one preset for one task
     :return: the study
     """
-    if isinstance(preset, str):
-        try:
-            task, preset, preset_name = preset, get_preset(preset), preset_name or preset
-        except KeyError as error:
-            raise TuneError(error.args[0]) from error
-    else:
-        preset = complete_preset(dict(preset))
-        task = str(preset["env"]).rsplit(":", 1)[-1]
-    for name, value in (("n_trials", n_trials), ("n_jobs", n_jobs), ("n_evaluations", n_evaluations)):
-        if value < (0 if name == "n_trials" else 1):
-            raise TuneError(f"{name} must be {'>= 0' if name == 'n_trials' else 'positive'}, got {value}")
+    task, preset, preset_name = _resolve_preset(preset, preset_name)
+    for name, value, least in (("n_trials", n_trials, 0), ("n_jobs", n_jobs, 1), ("n_evaluations", n_evaluations, 1)):
+        if value < least:
+            raise TuneError(f"{name} must be {'>= 0' if least == 0 else 'positive'}, got {value}")
     space = make_search_space(method, search_space)
     timesteps = timesteps or preset["timesteps"]
     study_name = study_name or f"{method}_{task}"
@@ -388,70 +455,22 @@ def optimize(
     if storage is None:
         out_dir.mkdir(parents=True, exist_ok=True)  # the default storage's file goes there
     url = storage or f"sqlite:///{(out_dir / 'study.db').resolve()}"
-    settings = {
-        "env": preset["env"],
-        "env_kwargs": preset["env_kwargs"],
-        "team_kwargs": preset["team_kwargs"],
-        "model_kwargs": preset["model_kwargs"],
-        "method": method,
-        "search_space": search_space_to_jsonable(space),
-        "timesteps": timesteps,
-        "n_evaluations": n_evaluations,
-        "eval_episodes": eval_episodes,
-        "seed": seed,
-        "emix_defaults": EMIX_DEFAULTS,
-    }
-    try:
-        # Stored with the study, so that every worker (and the best preset) reads the same.
-        settings = json.loads(json.dumps(jsonable(settings, strict=True)))
-    except TypeError as error:
-        raise TuneError(f"the preset's settings must be JSON values or classes to be stored: {error}") from error
-    try:
-        # A trial's env must build: check it here, once, rather than fail every trial on it.
-        make_env(preset["env"], preset["env_kwargs"]).close()
-    except (ImportError, AttributeError, TypeError, ValueError) as error:
-        raise TuneError(f"cannot build env {preset['env']!r} with {preset['env_kwargs']}: {error}") from error
-
+    settings = _study_settings(preset, method, space, timesteps, n_evaluations, eval_episodes, seed)
     start = time.perf_counter()
-    study_sampler, study_pruner = _make_sampler(sampler, space, seed), _make_pruner(pruner, timesteps)
     study = optuna.create_study(
         storage=open_storage(url, heartbeat_interval),
         study_name=study_name,
         direction="maximize",
-        sampler=study_sampler,
-        pruner=study_pruner,
+        sampler=_make_sampler(sampler, space, seed),
+        pruner=_make_pruner(pruner, timesteps),
         load_if_exists=True,
     )
     _check_study_settings(study, settings)
     # Only now, as sb3-emix train does: a storage that cannot be reached leaves no empty folder.
     out_dir.mkdir(parents=True, exist_ok=True)
-    # A trial of a worker that died before this one started is retried now, not after a trial.
-    with quiet_experimental():
-        optuna.storages.fail_stale_trials(study)
     run = TrialRun(
         n_trials, timesteps, n_evaluations, eval_episodes, seed, device, overlap_learning, str(out_dir), preset_name
     )
-    objective = _Objective(preset, method, space, run)
-    while True:
-        remaining = n_trials - counted_trials(study)
-        left = None if timeout is None else timeout - (time.perf_counter() - start)
-        if left is not None and left <= 0:
-            break
-        if remaining > 0:
-            with quiet_experimental():
-                study.optimize(
-                    objective,
-                    n_trials=remaining,
-                    timeout=left,
-                    n_jobs=n_jobs,
-                    catch=(*TRIAL_ERRORS, _StudyFull),
-                    callbacks=[_StopAtNTrials(n_trials)],
-                    gc_after_trial=True,
-                    show_progress_bar=show_progress_bar,
-                )
-        # A dead worker's trial counts as running until its heartbeat goes stale: wait for that,
-        # then run the retry the storage queues (or leave it to a live worker that takes it first).
-        if not retry_dead_trials(study, n_trials, heartbeat_interval):
-            break
+    _run_trials(study, _Objective(preset, method, space, run), n_jobs, timeout, heartbeat_interval, show_progress_bar)
     write_reports(study, out_dir, wall_time_s=time.perf_counter() - start, storage_url=shown_url(url))
     return study
