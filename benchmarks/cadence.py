@@ -67,7 +67,7 @@ def run(method: str, timesteps: int, seed: int) -> dict[str, object]:
         "train_freq": [N_ENVS, "episode"],
         "gamma": 0.9,
         "overlap_learning": overlap,
-        "gradient_steps_taken": model._n_updates,
+        "gradient_steps_taken": model.n_updates,
         "learn_seconds": seconds,
         "steps_per_s": model.num_timesteps / seconds,
         "greedy_return_mean": float(mean),

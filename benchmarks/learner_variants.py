@@ -86,7 +86,7 @@ def gradient(model: EMIX, batch: Any, loss_fn: Callable[..., Any], autocast: boo
 
     :param model: the model (its weights are not changed)
     :param batch: the episodes
-    :param loss_fn: ``model._loss`` or a compiled version of it
+    :param loss_fn: ``model.loss`` or a compiled version of it
     :param autocast: run the forward under bf16 autocast (weights and gradients stay fp32)
     :return: the loss and the gradient over ``model.policy.online_parameters``
     """
@@ -130,9 +130,9 @@ def measure(task: str, settings: dict[str, Any], repeats: int) -> dict[str, Any]
     """
     model, batch = fixed_batch_model(task, settings)
     steps_per_run = gradient_steps_per_run(model, task)
-    ref_loss, ref_grad = gradient(model, batch, model._loss, autocast=False)
+    ref_loss, ref_grad = gradient(model, batch, model.loss, autocast=False)
     out: dict[str, Any] = {"fp32": {}}
-    runs = {"fp32": lambda: gradient(model, batch, model._loss, False)}
+    runs = {"fp32": lambda: gradient(model, batch, model.loss, False)}
 
     def errors(loss: float, grad: th.Tensor) -> dict[str, float]:
         return {
@@ -142,12 +142,12 @@ def measure(task: str, settings: dict[str, Any], repeats: int) -> dict[str, Any]
         }
 
     try:
-        out["bf16 autocast"] = errors(*gradient(model, batch, model._loss, True))
-        runs["bf16 autocast"] = lambda: gradient(model, batch, model._loss, True)
+        out["bf16 autocast"] = errors(*gradient(model, batch, model.loss, True))
+        runs["bf16 autocast"] = lambda: gradient(model, batch, model.loss, True)
     except RuntimeError as error:  # an op without a bf16 CPU kernel
         out["bf16 autocast"] = {"error": str(error).splitlines()[0]}
     try:
-        compiled = th.compile(model._loss)
+        compiled = th.compile(model.loss)
         start = time.perf_counter()
         gradient(model, batch, compiled, False)
         out["torch.compile"] = {

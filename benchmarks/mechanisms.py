@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
         def _on_step(self) -> bool:
             weight = self.model.policy.agent_target.fc1.weight
             if self._last is not None and not th.equal(weight, self._last):
-                self.at.append(self.model._n_updates)
+                self.at.append(self.model.n_updates)
             self._last = weight.detach().clone()
             return True
 
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
     policy, m = model.policy, model.policy.n_target_mixers
     if hasattr(policy, "target_snapshot_steps"):
         oldest = int(policy.target_snapshot_steps.argmin())
-    else:  # the head the episode-counted round robin overwrites next
+    else:  # a tree from before target_snapshot_steps: the head its round robin overwrites next
         oldest = model._n_target_updates % m
 
     gap, scale, oldest_min, n_real = 0.0, 0.0, 0.0, 0.0
@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> None:
             deaths.append(died[kept].numpy())
     e, d = np.concatenate(energies), np.concatenate(deaths)
     between = sum((d == k).sum() * (e[d == k].mean() - e.mean()) ** 2 for k in np.unique(d)) / len(e)
-    print(f"task {args.task}, {args.timesteps:,} steps, seed {args.seed}, {model._n_updates} gradient steps")
+    print(f"task {args.task}, {args.timesteps:,} steps, seed {args.seed}, {model.n_updates} gradient steps")
     print(
         f"  steps between target updates (median): {np.median(np.diff(updates.at)) if len(updates.at) > 1 else 'n/a'}"
     )

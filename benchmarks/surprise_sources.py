@@ -63,13 +63,13 @@ class KeepSnapshots(BaseCallback):
 
     def _on_step(self) -> bool:
         model = self.model
-        if model.num_timesteps % self.every == 0 and model._n_updates > 0:
+        if model.num_timesteps % self.every == 0 and model.n_updates > 0:
             policy = model.policy
             self.snapshots.append(
                 Snapshot(
                     model.num_timesteps,
-                    model._n_updates % model.target_update_interval,
-                    model._n_updates // model.target_update_interval,
+                    model.n_updates % model.target_update_interval,
+                    model.n_updates // model.target_update_interval,
                     policy.target_snapshot_steps.clone(),
                     *(copy.deepcopy(m) for m in (policy.agent, policy.agent_target, policy.mixer_targets)),
                     copy.deepcopy(policy.surprise_scale),

@@ -176,7 +176,7 @@ def start_learner(model: EMIX) -> float:
     """
     start = time.perf_counter()
     model.train(1, model.batch_size)
-    model._finish_gradient_steps()
+    model.get_parameters()  # waits for the round in flight
     return time.perf_counter() - start
 
 
@@ -368,12 +368,12 @@ def breakdown(task: str, settings: dict[str, Any], episodes: int, repeats: int, 
     while model.replay_buffer.size() < batch_size:
         model.learn(100, reset_num_timesteps=False)
     model.gradient_steps = gradient_steps
-    length = model._episode_length()
+    length = float(np.mean([info["l"] for info in model.ep_info_buffer]))
     model.learn(int(2 * length), reset_num_timesteps=False)  # warm-up: the first gradient steps
     windows = []
     for _ in range(repeats):
         timer = PartTimer()
-        episodes_before, updates_before = model._episode_num, model._n_updates
+        episodes_before, updates_before = model.n_episodes, model.n_updates
         steps_before = model.num_timesteps
         shim_training(timer, model)
         try:
@@ -382,7 +382,7 @@ def breakdown(task: str, settings: dict[str, Any], episodes: int, repeats: int, 
             wall = time.perf_counter() - start
         finally:
             timer.restore()
-        n = model._episode_num - episodes_before
+        n = model.n_episodes - episodes_before
         ms = {part: 1000 * seconds / n for part, seconds in timer.seconds.items()}
         ms["other"] = 1000 * wall / n - sum(ms.values())
         windows.append(
@@ -395,7 +395,7 @@ def breakdown(task: str, settings: dict[str, Any], episodes: int, repeats: int, 
                     "mixer": model.mixer,
                 },
                 episodes=n,
-                gradient_steps=model._n_updates - updates_before,
+                gradient_steps=model.n_updates - updates_before,
                 steps_per_s=(model.num_timesteps - steps_before) / wall,
                 wall_ms=1000 * wall / n,
                 ms=ms,
@@ -450,7 +450,7 @@ model.learn({steps})
 buffer = model.replay_buffer
 print(json.dumps({{"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "buffer_mb": buffer.nbytes() / 2**20, "episodes": buffer.size(),
-                  "buffer_capacity": buffer.buffer_size, "updates": model._n_updates}}))
+                  "buffer_capacity": buffer.buffer_size, "updates": model.n_updates}}))
 """
     env = dict(os.environ)
     if mmap_threshold is not None:

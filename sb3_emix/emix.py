@@ -234,6 +234,11 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         return self._episode_num
 
     @property
+    def team_settings(self) -> dict[str, Any]:
+        """The team env's settings the model trains with (``black_death``, ``reward_aggregation``), saved with it."""
+        return dict(self._team_env_settings)
+
+    @property
     def n_target_mixers(self) -> int:
         """Number m of target mixers (owned by the policy)."""
         return self.policy.n_target_mixers
@@ -272,9 +277,11 @@ class EMIX(CheckpointMixin, OffPolicyAlgorithm):
         """The settings a gradient step reads, as they are now."""
         return LossSettings(self.gamma, self.beta, self.max_grad_norm, self.target_update_interval)
 
-    def _loss(self, batch: EpisodeBatch, n_real: th.Tensor | None = None) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+    def loss(self, batch: EpisodeBatch, n_real: th.Tensor | None = None) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """
-        The EMIX loss of ``docs/algorithm.md`` (:func:`~sb3_emix.loss.emix_loss`) with this model's settings.
+        The EMIX loss of ``docs/algorithm.md`` (:func:`~sb3_emix.loss.emix_loss`) with this model's
+        settings: what a gradient step of :meth:`train` minimises, for tests and benchmarks (it
+        updates the ``scaled`` reading's statistics, as a gradient step does).
 
         :param batch: sampled episodes
         :param n_real: real transitions of the whole batch when ``batch`` is one chunk of it

@@ -29,7 +29,7 @@ def collected(model, steps: int = 120) -> EpisodeBatch:
 
 
 def reference_qmix_loss(model, batch: EpisodeBatch) -> th.Tensor:
-    """Double-Q QMIX loss written step by step, independently of EMIX._loss."""
+    """Double-Q QMIX loss written step by step, independently of EMIX.loss."""
     policy, gamma = model.policy, model.gamma
     b, t, n = batch.actions.shape
 
@@ -79,7 +79,7 @@ def test_beta0_single_target_equals_double_q_qmix_loss():
             p.add_(0.1 * th.randn_like(p))
         for p in model.policy.mixer.parameters():
             p.add_(0.1 * th.randn_like(p))
-    loss, _ = model._loss(batch)
+    loss, _ = model.loss(batch)
     expected = reference_qmix_loss(model, batch)
     assert batch.terminated.sum() > 0 and loss.item() > 0
     th.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
@@ -95,10 +95,10 @@ def test_loss_with_energy_adds_beta_times_surprise_on_both_sides():
     with th.no_grad():
         for p in model.policy.surprise_mixer.parameters():
             p.add_(0.1 * th.randn_like(p))
-    loss, stats = model._loss(batch)
+    loss, stats = model.loss(batch)
     plain_beta = model.beta
     model.beta = 0.0
-    q_loss, _ = model._loss(batch)
+    q_loss, _ = model.loss(batch)
     model.beta = plain_beta
     # Recompute the energy terms from their definition and check the loss moves accordingly.
     policy, t = model.policy, batch.rewards.shape[1]
@@ -189,8 +189,8 @@ def test_padded_steps_change_neither_loss_nor_gradients():
         alive=padded(batch.alive, True),
     )
     params = list(model.policy.online_parameters)
-    loss, _ = model._loss(batch)
-    loss_pad, _ = model._loss(garbage)
+    loss, _ = model.loss(batch)
+    loss_pad, _ = model.loss(garbage)
     th.testing.assert_close(loss, loss_pad)
     for g, gp in zip(th.autograd.grad(loss, params), th.autograd.grad(loss_pad, params)):
         th.testing.assert_close(g, gp)
@@ -257,7 +257,7 @@ def test_unavailable_actions_are_never_chosen_as_next_action_in_the_target():
         y = batch.rewards + model.gamma * (1 - batch.terminated) * policy.mixer_targets(q_next, batch.state[:, 1:])[0]
         return ((y * batch.mask).sum() / batch.mask.sum()).item()
 
-    _, stats = model._loss(batch)
+    _, stats = model.loss(batch)
     assert stats["target_mean"].item() == pytest.approx(target_mean(batch.action_mask[:, 1:]), rel=1e-5)
     assert stats["target_mean"].item() != pytest.approx(target_mean(th.ones_like(batch.action_mask[:, 1:])), rel=1e-3)
 
@@ -266,11 +266,11 @@ def test_truncation_bootstraps_and_termination_does_not():
     model = toy_model(ToyEnv(max_steps=4), beta=0.0, n_target_mixers=1, gamma=0.9)
     batch = collected(model)
     assert batch.terminated.sum() == 0  # toy time limit is a truncation
-    _, stats = model._loss(batch)
+    _, stats = model.loss(batch)
     ended = batch._replace(
         terminated=batch.mask * (th.arange(batch.mask.shape[1]) == batch.mask.sum(1, keepdim=True) - 1)
     )
-    _, stats_term = model._loss(ended)
+    _, stats_term = model.loss(ended)
     assert not th.isclose(stats["target_mean"], stats_term["target_mean"])
     term_model = toy_model(ToyEnv(max_steps=9, terminate_at=4), beta=0.0)
     term_batch = collected(term_model)

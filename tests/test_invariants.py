@@ -72,7 +72,7 @@ def test_a_step_whose_gradient_exceeds_max_grad_norm_moves_by_the_clipped_gradie
     batch = model.replay_buffer.sample(4)
     before = [p.detach().clone() for p in policy.online_parameters]
     policy.optimizer.zero_grad(set_to_none=True)
-    loss, _ = model._loss(batch)
+    loss, _ = model.loss(batch)
     grads = th.autograd.grad(loss, policy.online_parameters, allow_unused=True)
     grads = [th.zeros_like(p) if g is None else g for g, p in zip(grads, policy.online_parameters)]
     norm = th.sqrt(sum((g**2).sum() for g in grads))

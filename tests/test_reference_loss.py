@@ -2,7 +2,7 @@
 
 The reference is written from ``shared/design/ALGORITHM.md`` with plain loops over episodes,
 steps and agents, the GRU and the mixers spelled out from their weights. It shares no code with
-``EMIX._loss``: a sign, an index, a mask or a detach that differs shows up in the loss or in the
+``EMIX.loss``: a sign, an index, a mask or a detach that differs shows up in the loss or in the
 gradients. ``tests/breaks.py`` applies deliberate breaks to ``_loss`` and checks this file fails.
 """
 
@@ -213,7 +213,7 @@ def test_loss_and_gradients_equal_the_reference(surprise_update, n_target_mixers
     policy = model.policy
     batch = synthetic_batch(policy.obs_dim, policy.state_dim, policy.n_actions)
     expected = reference_loss(model, batch)
-    loss, stats = model._loss(batch)
+    loss, stats = model.loss(batch)
     assert math.isfinite(expected.item()) and expected.item() > 0
     th.testing.assert_close(loss, expected, rtol=1e-7, atol=1e-7)
     assert not any(p.requires_grad for p in policy.surprise_mixer.parameters())
@@ -254,7 +254,7 @@ def test_changing_only_the_alive_flags_leaves_the_energy_and_the_loss_unchanged(
         batch = synthetic_batch(policy.obs_dim, policy.state_dim, policy.n_actions)
         if alive == "all present":
             batch = batch._replace(alive=th.ones_like(batch.alive))
-        loss, stats = model._loss(batch)
+        loss, stats = model.loss(batch)
         results.append((loss.detach(), stats["energy_ratio"], policy.surprise_scale))
     (loss_a, energy_a, scale_a), (loss_b, energy_b, scale_b) = results
     assert not th.equal(synthetic_batch(4, 8, 3).alive, th.ones_like(batch.alive))  # the flags did change

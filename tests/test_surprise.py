@@ -73,7 +73,7 @@ def test_a_batch_with_zero_reward_and_zero_energy_stays_finite():
     q = th.ones(batch.actions.shape, dtype=th.float64)
     energy, term = surprise_term(model.policy, batch, q, q, BETA)
     assert (energy == 0).all() and (term == 0).all()
-    loss, stats = model._loss(batch)
+    loss, stats = model.loss(batch)
     # oldest_head_min is NaN by design while every head holds the same snapshot.
     assert th.isfinite(loss) and all(th.isfinite(v) for k, v in stats.items() if k != "oldest_head_min")
 

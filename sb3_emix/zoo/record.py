@@ -90,7 +90,7 @@ def record(
             f"the env has render_mode={getattr(env, 'render_mode', None)!r}, and a recording needs 'rgb_array' "
             f"(its render_modes: {modes}); matrix games have nothing to draw"
         )
-    team_env = as_team_vec_env(env, **model._team_env_settings)
+    team_env = as_team_vec_env(env, **model.team_settings)
     mp4 = importlib.util.find_spec("imageio_ffmpeg") is not None
     stem = Path(path_stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
