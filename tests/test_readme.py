@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from sb3_emix.zoo.cli import build_parser
-from sb3_emix.zoo.presets import PRESETS
+from sb3_emix.zoo.presets import FAMILIES, HYPERPARAMS_DIR, read_data_file
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 USAGE = Path(__file__).resolve().parent.parent / "docs" / "usage.md"
@@ -41,8 +41,9 @@ def test_the_usage_doc_lists_every_command_of_the_parser_and_gives_each_a_sectio
     assert set(re.findall(r"^### `sb3-emix (\w+)", section, re.M)) == commands
 
 
-def test_the_usage_doc_has_a_row_per_preset_with_its_env_and_timesteps():
-    rows = re.findall(r"^\| `([^`]+)` \| `([^`]+)`[^|]*\| ([\d,]+) \|", usage_section("Presets"), re.M)
-    assert [name for name, _, _ in rows] == list(PRESETS)
-    for name, env, timesteps in rows:
-        assert (env, int(timesteps.replace(",", ""))) == (PRESETS[name]["env"], PRESETS[name]["timesteps"]), name
+def test_the_usage_doc_names_every_preset_in_the_row_of_its_family_file():
+    rows = dict(re.findall(r"^\| `(\w+)\.yml` \| ([^|]+) \|", usage_section("Presets"), re.M))
+    assert sorted(rows) == sorted(FAMILIES)
+    for family, names in rows.items():
+        table = read_data_file(HYPERPARAMS_DIR / f"{family}.yml", "preset file")
+        assert re.findall(r"`([^`]+)`", names) == list(table), family

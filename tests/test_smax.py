@@ -231,3 +231,21 @@ def test_the_smax_presets_feed_the_learner_at_least_the_anchors_transitions_per_
     model.learn(6_000, reset_num_timesteps=False)
     ratio = (model._n_sampled_transitions - before) / (model.num_timesteps - steps)
     assert ratio >= SMAX_REPLAY_RATIO and model.replay_ratio > 0
+
+
+@pytest.mark.slow
+def test_qmix_learns_the_smallest_smacv2_style_scenario_within_a_short_budget():
+    # smax-smacv2_5_units draws unit types and start positions anew every episode. 50k steps of the
+    # preset took QMIX's greedy return (64 battles) from 0.04 to 7.50 (seed 0) and from 1.38 to 9.43
+    # (seed 1), winning 12.5% and 20.3%: 4-5 min on one contended core.
+    pytest.importorskip("jaxmarl")
+    from sb3_emix.evaluation import evaluate_team
+    from sb3_emix.zoo.presets import METHODS, build_team_env, get_preset
+
+    name = "smax-smacv2_5_units"
+    env, eval_env = build_team_env(name), build_team_env(name, n_envs=8)
+    model = EMIX("MlpPolicy", env, seed=0, device="cpu", **get_preset(name)["model_kwargs"], **METHODS["QMIX"])
+    untrained = evaluate_team(model, eval_env, 32, seed=1000)
+    model.learn(50_000, log_interval=None)
+    trained = evaluate_team(model, eval_env, 32, seed=1000)
+    assert trained.return_mean > untrained.return_mean + 3.0, (untrained, trained)

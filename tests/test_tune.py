@@ -420,12 +420,12 @@ def test_grid_sampler_needs_lists_of_choices(tmp_path):
 
 
 def test_tune_without_optuna_says_how_to_install_it(monkeypatch, capsys):
-    import sb3_emix
+    import sb3_emix.zoo
 
     monkeypatch.setitem(sys.modules, "optuna", None)
     for name in [m for m in sys.modules if m.startswith("sb3_emix.zoo.tune")]:
         monkeypatch.delitem(sys.modules, name)
-    monkeypatch.delattr(sb3_emix, "tune")  # else the import finds the package's attribute
+    monkeypatch.delattr(sb3_emix.zoo, "tune")  # else the import finds the package's attribute
     assert main(["tune"]) == 2
     assert 'needs Optuna: from a clone of sb3-emix, pip install -e ".[tune]"' in capsys.readouterr().err
 
