@@ -45,7 +45,8 @@ def test_importing_the_library_loads_none_of_the_zoo():
         "    if info.name != 'sb3_emix.zoo':\n"
         "        importlib.import_module(info.name)\n"
         "print(sorted(m for m in sys.modules if m.startswith('sb3_emix.zoo')))\n"
-        "print('optuna' in sys.modules, 'matplotlib' in sys.modules, 'huggingface_hub' in sys.modules)\n"
+        # The zoo's own extras (matplotlib is not among them: SB3's older loggers import it).
+        "print('optuna' in sys.modules, 'huggingface_hub' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.splitlines()[-2:] == ["[]", "False False False"]
+    assert out.splitlines()[-2:] == ["[]", "False False"]
