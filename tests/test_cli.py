@@ -625,3 +625,12 @@ def test_a_run_interrupted_between_checkpoints_and_resumed_is_the_uninterrupted_
     assert models[0].num_timesteps == models[1].num_timesteps == 4002 and models[0].n_updates > 0
     for (key, ours), theirs in zip(models[0].policy.state_dict().items(), models[1].policy.state_dict().values()):
         assert torch.equal(ours, theirs), key
+
+
+def test_a_setting_the_model_refuses_names_the_training_not_the_env(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(Path(__file__).parent)  # toy_env importable from the working directory
+    argv = ["train", "--env", "toy_env:ToyEnv", "--beta", "-1", "--output", str(tmp_path / "run")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot train on 'toy_env:ToyEnv' with {}: beta must be >= 0" in err
+    assert not (tmp_path / "run").exists()

@@ -126,12 +126,15 @@ def _resolve_env(args: argparse.Namespace) -> tuple[dict[str, Any] | None, str, 
 
 
 @contextlib.contextmanager
-def _env_errors(spec: str, env_kwargs: dict[str, Any]) -> Iterator[None]:
-    """Building the env of ``spec``: the user's mistakes (an import, a keyword, a value) become a :class:`CLIError`."""
+def _env_errors(spec: str, env_kwargs: dict[str, Any], doing: str = "build env") -> Iterator[None]:
+    """
+    Building the env of ``spec`` (and, to train, the model): the user's mistakes (an import, a
+    keyword, a value) become a :class:`CLIError` that says what could not be done.
+    """
     try:
         yield
     except (ImportError, AttributeError, TypeError, ValueError) as error:
-        raise CLIError(f"cannot build env {spec!r} with {env_kwargs}: {error}") from error
+        raise CLIError(f"cannot {doing} {spec!r} with {env_kwargs}: {error}") from error
 
 
 def _run_name(args: argparse.Namespace) -> str:
@@ -313,7 +316,7 @@ def _prepare_training(args: argparse.Namespace, replaced: ReplacedRun) -> _Train
     settings["tensorboard_log"] = tensorboard_log
     kwargs = {**model_kwargs, "overlap_learning": overlap, "tensorboard_log": tensorboard_log}
     team_kwargs = dict(preset["team_kwargs"]) if preset else {}
-    with _env_errors(spec, env_kwargs):
+    with _env_errors(spec, env_kwargs, doing="train on"):
         run = build_run(spec, env_kwargs, team_kwargs, kwargs, args.seed, args.device, args.n_envs, args.num_cpus, 1)
     earlier = _EarlierRun()
     if args.resume:
