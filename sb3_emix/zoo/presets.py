@@ -98,8 +98,8 @@ def _load_presets() -> dict[str, dict[str, Any]]:
         for name, preset in table.items():
             if name in presets:
                 raise ValueError(f"preset file {path}: {name!r} is also in another family's file")
-            # A YAML alias shares one mapping between presets: each gets a copy of its own.
-            presets[name] = check_preset(copy.deepcopy(preset), f"{path}: {name}")
+            # check_preset completes a copy: a YAML alias's shared mapping is not shared after it.
+            presets[name] = check_preset(preset, f"{path}: {name}")
     return presets
 
 
