@@ -410,6 +410,9 @@ def _write_run_folder(training: _Training, untrained: TeamEvaluation, trained: T
         scalars = {k: v for k, v in dataclasses.asdict(summary).items() if isinstance(v, int | float)}
         training.wandb_run.summary.update(scalars)
         training.wandb_run.finish()
+        # finish() only asks W&B's service to close the run's files; teardown waits until it has, so
+        # the run folder is complete (for `wandb sync`) when train returns, not some time later.
+        training.wandb.teardown()
         training.wandb.tensorboard.unpatch()  # the patch outlives the run: leave later writers in this process alone
     print(
         f"Greedy evaluation: untrained {untrained.describe()} -> trained {trained.describe()} after "
