@@ -217,25 +217,28 @@ def plot_results(rows: Sequence[dict[str, Any]], out_dir: Path, tasks: Sequence[
     plt.close(fig)
 
 
-def diagnostics_table(rows: Sequence[dict[str, Any]], tasks: Sequence[str], methods: Sequence[str]) -> str:
+def diagnostics_table(
+    rows: Sequence[dict[str, Any]], tasks: Sequence[str], methods: Sequence[str], keys: Sequence[str] = DIAGNOSTICS
+) -> str:
     """
     A Markdown table of each diagnostic, averaged over a run's evaluations and then over seeds.
 
     :param rows: rows of :func:`collect_rows`
     :param tasks: preset names
-    :param methods: method names (those without an energy term are left out)
-    :return: the table (empty when no run has an energy term)
+    :param methods: method names (those without any of ``keys`` logged are left out)
+    :param keys: the row's metrics to average
+    :return: the table (empty when no run has any of them)
     """
     lines = [
-        "| task | method | " + " | ".join(DIAGNOSTICS) + " |",
-        "|---|---|" + "---:|" * len(DIAGNOSTICS),
+        "| task | method | " + " | ".join(keys) + " |",
+        "|---|---|" + "---:|" * len(keys),
     ]
     for task in tasks:
         for method in methods:
             cell_rows = [r for r in rows if r["task"] == task and r["method"] == method]
             seeds = sorted({r["seed"] for r in cell_rows})
             cells = []
-            for key in DIAGNOSTICS:
+            for key in keys:
                 per_seed = [
                     float(np.mean(values))
                     for seed in seeds

@@ -1,12 +1,15 @@
-"""The decision rule of the SMAX comparison (benchmarks/results/smax/PLAN.md), applied.
+"""The decision rules of the SMAX comparisons, applied: the first (benchmarks/results/smax/PLAN.md)
+and the second (benchmarks/results/smax2/PLAN.md).
 
-    python benchmarks/smax_rule.py                      # the committed runs (learning.csv)
-    python benchmarks/smax_rule.py --out OTHER_FOLDER   # the grid's own output folder (runs/)
+    python benchmarks/smax_rule.py                      # the first study's committed runs (learning.csv)
+    python benchmarks/smax_rule.py --study smax2        # the second study's
+    python benchmarks/smax_rule.py --out OTHER_FOLDER   # a grid's own output folder (runs/)
 
-Prints the pre-screen, then per map every cell's final greedy win rate and area under the
-win-rate curve, the paired differences EMIX - QMIX, EMIX - TwinQMIX and TwinQMIX - QMIX (mean with
-its 95% t-interval, Wilcoxon p) with the plan's verdict, rliable's IQM and probability of
-improvement, and the beta ablation where it ran. Missing cells leave a verdict open.
+Prints the pre-screen (the second study's with its choice of maps and the grid's power), then per
+map every cell's final greedy win rate and area under the win-rate curve, the paired differences
+EMIX - QMIX, EMIX - TwinQMIX and TwinQMIX - QMIX (mean with its 95% t-interval, Wilcoxon p) with
+the plan's verdict, rliable's IQM and probability of improvement, and the beta ablation where it
+ran. Missing cells leave a verdict open.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from learning_report import collect_rows, mean_ci95, wilcoxon_p
+from learning_report import collect_rows, diagnostics_table, mean_ci95, wilcoxon_p
+from learning_runs import TRAIN_METRICS
 
 CANDIDATES = ("smax-3s_vs_5z", "smax-10m_vs_11m", "smax-5m_vs_6m")
 MAPS = ("smax-3m", *CANDIDATES)
@@ -28,6 +32,24 @@ BETAS = ("EMIX-beta0.001", "EMIX-beta0.1")
 SEEDS = (0, 1, 2, 3, 4)
 PRESCREEN_SEED = 100
 BUDGET = 1_000_000
+
+# The second study. The paper's Table 1 (SMAC, 2M steps, 5 seeds): EMIX and QMIX success rates
+# (mean, +-) on the maps SMAX has, as the first plan recorded them; None where it did not.
+PAPER_TABLE1: dict[str, tuple[tuple[float, float], tuple[float, float]] | None] = {
+    "smax-3s_vs_5z": ((52.91, 11.80), (43.44, 7.09)),
+    "smax-10m_vs_11m": ((75.35, 2.30), (70.36, 2.87)),
+    "smax-5m_vs_6m": ((37.07, 2.42), (34.42, 2.63)),
+    "smax-3m": ((94.90, 0.39), (93.43, 0.20)),
+    "smax-8m": None,
+    "smax-2s3z": None,
+    "smax-3s5z": None,
+}
+PRESCREEN2_SEEDS = (300, 301)
+BUDGET2 = 2_000_000
+QUALIFY = (20.0, 90.0)  # both seeds' final win rates in this range, in %
+EVAL_EPISODES = 128
+# The grid's seeds per chosen map, as smax2/PLAN.md fixes them before the grid's first run.
+SEEDS2 = (0, 1, 2, 3, 4)
 
 
 def run_scores(rows: Sequence[dict], budget: int = BUDGET) -> dict[tuple[str, str, int], tuple[float, float]]:
@@ -117,8 +139,14 @@ def prescreen(out: Path) -> None:
 
 
 def compare_map(
-    rows: Sequence[dict], task: str, methods: Sequence[str], pairs: Sequence[tuple[str, str]], baseline: str
-) -> None:
+    rows: Sequence[dict],
+    task: str,
+    methods: Sequence[str],
+    pairs: Sequence[tuple[str, str]],
+    baseline: str,
+    seeds: Sequence[int] = SEEDS,
+    budget: int = BUDGET,
+) -> dict[str, list[float]]:
     """
     Print one map's cells, paired differences with verdicts and rliable's estimates.
 
@@ -127,34 +155,37 @@ def compare_map(
     :param methods: the methods whose cells are printed
     :param pairs: the ``(first, second)`` differences to judge
     :param baseline: the method rliable's probability of improvement is taken over
+    :param seeds: the seeds the plan asks for
+    :param budget: the runs' budget
+    :return: each method's final win rates (%) of the complete runs
     """
-    scores = run_scores(rows)
-    print("| method | " + " | ".join(f"seed {s}" for s in SEEDS) + " | final: mean [95% CI] | AUC: mean [95% CI] |")
-    print("|---|" + "---:|" * len(SEEDS) + "---|---|")
+    scores = run_scores(rows, budget)
+    print("| method | " + " | ".join(f"seed {s}" for s in seeds) + " | final: mean [95% CI] | AUC: mean [95% CI] |")
+    print("|---|" + "---:|" * len(seeds) + "---|---|")
     finals = {}
     for method in methods:
-        cells = [scores.get((task, method, s)) for s in SEEDS]
+        cells = [scores.get((task, method, s)) for s in seeds]
         done = [c for c in cells if c is not None]
         finals[method] = [c[0] for c in done]
         text = " | ".join("" if c is None else f"{c[0]:.1f} ({c[1]:.1f})" for c in cells)
         print(f"| {method} | {text} | {interval(finals[method], False)} | {interval([c[1] for c in done], False)} |")
     state = map_state(finals)
-    complete = all(len(v) == len(SEEDS) for v in finals.values())
+    complete = all(len(v) == len(seeds) for v in finals.values())
     print(f"\n(each cell: final win rate % (AUC %)); the map is {state}{'' if complete else ' so far'}\n")
     print("| difference | seeds | final: mean [95% CI] | Wilcoxon p | AUC: mean [95% CI] | verdict |")
     print("|---|---:|---|---:|---|---|")
     for first, second in pairs:
-        seeds = [s for s in SEEDS if (task, first, s) in scores and (task, second, s) in scores]
-        if len(seeds) < 2:
-            print(f"| {first} - {second} | {len(seeds)} | (not enough cells) | | | |")
+        paired = [s for s in seeds if (task, first, s) in scores and (task, second, s) in scores]
+        if len(paired) < 2:
+            print(f"| {first} - {second} | {len(paired)} | (not enough cells) | | | |")
             continue
-        final = np.array([scores[task, first, s][0] - scores[task, second, s][0] for s in seeds])
-        auc = [scores[task, first, s][1] - scores[task, second, s][1] for s in seeds]
-        said = verdict(final, first, second, len(SEEDS))
+        final = np.array([scores[task, first, s][0] - scores[task, second, s][0] for s in paired])
+        auc = [scores[task, first, s][1] - scores[task, second, s][1] for s in paired]
+        said = verdict(final, first, second, len(seeds))
         if state != "judged":
             said = f"{state}: described only ({said})"
         print(
-            f"| {first} - {second} | {len(seeds)} | {interval(final)} | {wilcoxon_p(final):.3g} | "
+            f"| {first} - {second} | {len(paired)} | {interval(final)} | {wilcoxon_p(final):.3g} | "
             f"{interval(auc)} | {said} |"
         )
     complete = {m: v for m, v in finals.items() if len(v) >= 2}
@@ -164,19 +195,173 @@ def compare_map(
         print(f"\nrliable over the final win rates (IQM, probability of improvement over {baseline}):\n")
         print(comparison_table(compare(complete, baseline, task=task)))
     print()
+    return finals
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def paper_gap(task: str) -> float | None:
+    """The paper's EMIX - QMIX gap on ``task`` (Table 1, points), or None where it was not recorded."""
+    row = PAPER_TABLE1.get(task)
+    return None if row is None else round(row[0][0] - row[1][0], 2)
+
+
+def qualifies(finals: Sequence[float]) -> bool:
+    """Whether a map qualifies: both pre-screen seeds' final win rates (%) within :data:`QUALIFY`."""
+    low, high = QUALIFY
+    return len(finals) == len(PRESCREEN2_SEEDS) and all(low <= f <= high for f in finals)
+
+
+def choose_maps(finals: dict[str, list[float]]) -> tuple[list[str], str]:
     """
-    Print the pre-screen, the comparison per map and the beta ablation.
+    The second plan's choice of the grid's maps from the pre-screen: the two qualifying maps
+    with the largest paper gap (maps without one after, ties to the lower mean QMIX rate);
+    decided only once every map that could outrank the choice has run.
 
-    :param argv: the command line's arguments (default: ``sys.argv[1:]``)
-    :return: the exit status
+    :param finals: each map's complete pre-screen runs' final win rates (%)
+    :return: the chosen maps and why (no maps while the choice is open or none qualifies)
     """
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="benchmarks/results/smax", help="the comparison's output folder")
-    args = parser.parse_args(argv)
-    out = Path(args.out)
+    gaps = sorted({g for m in PAPER_TABLE1 if (g := paper_gap(m)) is not None}, reverse=True)
+    groups = [[m for m in PAPER_TABLE1 if paper_gap(m) == g] for g in [*gaps, None]]
+    chosen: list[str] = []
+    for group in groups:
+        waiting = [m for m in group if len(finals.get(m, [])) < len(PRESCREEN2_SEEDS)]
+        if waiting:
+            return [], f"open: {', '.join(waiting)} not complete"
+        chosen += sorted((m for m in group if qualifies(finals[m])), key=lambda m: np.mean(finals[m]))
+        if len(chosen) >= 2:
+            return chosen[:2], "two maps qualify"
+    if not chosen:
+        return [], "no map qualifies: the grid does not run on this rule's maps (a new plan is written)"
+    fallback = [m for m in PAPER_TABLE1 if m not in chosen and min(finals[m]) >= 10]
+    if not fallback:
+        return chosen, "one map qualifies, and no other map has both seeds at 10% or more"
+    second = min(fallback, key=lambda m: abs(np.mean(finals[m]) - 55))
+    return [*chosen, second], f"one map qualifies; {second} (both seeds >= 10%, mean closest to 55%) did not"
+
+
+def spread(finals: Sequence[float]) -> float:
+    """
+    The plan's ``s``: the larger of the seeds' standard deviation and the binomial floor.
+
+    :param finals: the pre-screen's final win rates (%) on one map
+    :return: ``s`` in points
+    """
+    p = float(np.mean(finals)) / 100
+    return max(float(np.std(finals, ddof=1)), 100 * math.sqrt(p * (1 - p) / EVAL_EPISODES))
+
+
+def detectable_difference(s: float, n_seeds: int) -> float:
+    """
+    The smallest paired mean difference a two-sided 95% t-interval detects with 80% power,
+    the paired difference's standard deviation taken as ``sqrt(2) s``.
+
+    :param s: the spread of one method's final win rates (points)
+    :param n_seeds: the paired seeds
+    :return: the difference in points
+    """
+    from scipy.stats import t
+
+    df = n_seeds - 1
+    return float((t.ppf(0.975, df) + t.ppf(0.80, df)) * math.sqrt(2) * s / math.sqrt(n_seeds))
+
+
+def prescreen2(rows: Sequence[dict]) -> list[str]:
+    """
+    Print the second study's pre-screen, its choice of maps and the grid's power.
+
+    :param rows: rows of the pre-screen's runs
+    :return: the chosen maps
+    """
+    scores = run_scores(rows, BUDGET2)
+    wall = {(r["task"], r["seed"]): r["wall_time_s"] for r in rows if r["timesteps"] == BUDGET2}
+    seeds = PRESCREEN2_SEEDS
+    print(f"Stage 1, pre-screen (QMIX, seeds {seeds[0]} and {seeds[1]}, 2M steps, {EVAL_EPISODES} greedy episodes):\n")
+    head = " | ".join(f"seed {s}" for s in seeds)
+    print(f"| map | paper's EMIX - QMIX | {head} | qualifies | wall time per run |")
+    print("|---|---:|" + "---:|" * len(seeds) + "---|---:|")
+    finals = {}
+    for task in PAPER_TABLE1:
+        finals[task] = [scores[task, "QMIX", s][0] for s in seeds if (task, "QMIX", s) in scores]
+        cells = " | ".join(f"{scores[task, 'QMIX', s][0]:.1f}%" if (task, "QMIX", s) in scores else "" for s in seeds)
+        gap = paper_gap(task)
+        done = len(finals[task]) == len(seeds)
+        said = ("yes" if qualifies(finals[task]) else "no") if done else "(not complete)"
+        times = [wall[task, s] for s in seeds if (task, s) in wall]
+        cost = f"{np.mean(times):,.0f} s" if times else ""
+        print(f"| {task} | {'' if gap is None else f'{gap:+.2f}'} | {cells} | {said} | {cost} |")
+    chosen, why = choose_maps(finals)
+    print(f"\nChosen maps: {', '.join(chosen) or 'none'} ({why})\n")
+    if chosen:
+        print(power_table({task: finals[task] for task in chosen}) + "\n")
+    return chosen
+
+
+def power_table(finals: dict[str, list[float]]) -> str:
+    """
+    The plan's power per chosen map: ``s``, the smallest detectable paired difference at 5 and
+    10 seeds, beside the paper's gap.
+
+    :param finals: per chosen map, the pre-screen's final win rates (%)
+    :return: a Markdown table
+    """
+    lines = [
+        "| map | s | detectable at 5 seeds | at 10 seeds | paper's gap | the grid detects the paper's gap |",
+        "|---|---:|---:|---:|---:|---|",
+    ]
+    for task, values in finals.items():
+        s, gap = spread(values), paper_gap(task)
+        at5, at10 = detectable_difference(s, 5), detectable_difference(s, 10)
+        if gap is None:
+            can, shown = "(no gap recorded)", ""
+        else:
+            can, shown = ("yes" if at5 <= gap else "at 10 seeds" if at10 <= gap else "no"), f"{gap:+.2f}"
+        lines.append(f"| {task} | {s:.1f} | {at5:.1f} | {at10:.1f} | {shown} | {can} |")
+    return "\n".join(lines)
+
+
+def ablation_map(finals: dict[str, dict[str, list[float]]], n_seeds: int) -> str | None:
+    """
+    The second plan's map for the beta ablation: of the maps whose grid is complete, the one
+    where the methods' mean final win rate is highest, none of them below 20%.
+
+    :param finals: per chosen map, each method's final win rates (%)
+    :param n_seeds: the seeds each cell needs
+    :return: the map, or None while the grid is incomplete or where no map qualifies
+    """
+    if any(len(v) < n_seeds for cells in finals.values() for v in cells.values()):
+        return None
+    means = {task: [float(np.mean(v)) for v in cells.values()] for task, cells in finals.items()}
+    learned = [task for task, m in means.items() if m and min(m) >= 20]
+    return max(learned, key=lambda task: np.mean(means[task])) if learned else None
+
+
+def second_study(out: Path) -> None:
+    """
+    Print the second study: the pre-screen, the grid on the chosen maps, the beta ablation.
+
+    :param out: the study's folder (``learning.csv`` or ``runs/``, the pre-screen in ``prescreen/``)
+    """
+    chosen = prescreen2(collect_rows(out / "prescreen", list(PAPER_TABLE1), ["QMIX"], list(PRESCREEN2_SEEDS)))
+    rows = collect_rows(out, chosen, [*METHODS, *BETAS], list(SEEDS2))
+    finals = {}
+    for task in chosen:
+        print(f"## {task}\n")
+        finals[task] = compare_map(rows, task, METHODS, PAIRS, "QMIX", SEEDS2, BUDGET2)
+        if table := diagnostics_table(rows, [task], METHODS, TRAIN_METRICS):
+            print(f"Maxmin heads and energy, each run's mean over its evaluations, then over seeds:\n\n{table}\n")
+    beta_map = ablation_map(finals, len(SEEDS2))
+    print(f"Beta ablation map: {beta_map or 'open'}\n")
+    if beta_map:
+        print(f"### beta ablation on {beta_map}\n")
+        pairs = [(beta, "TwinQMIX") for beta in (*BETAS, "EMIX")]
+        compare_map(rows, beta_map, ("TwinQMIX", *BETAS, "EMIX"), pairs, "TwinQMIX", SEEDS2, BUDGET2)
+
+
+def first_study(out: Path) -> None:
+    """
+    Print the first study: the pre-screen, the comparison per map and the beta ablation.
+
+    :param out: the study's folder
+    """
     prescreen(out)
     rows = collect_rows(out, list(MAPS), [*METHODS, *BETAS], list(SEEDS))
     for task in MAPS:
@@ -187,6 +372,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"### beta ablation on {task}\n")
                 pairs = [(beta, "TwinQMIX") for beta in (*BETAS, "EMIX")]
                 compare_map(rows, task, ("TwinQMIX", *BETAS, "EMIX"), pairs, "TwinQMIX")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """
+    Print a study's tables.
+
+    :param argv: the command line's arguments (default: ``sys.argv[1:]``)
+    :return: the exit status
+    """
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--study", choices=["smax", "smax2"], default="smax", help="which comparison")
+    parser.add_argument("--out", help="the study's output folder (default: benchmarks/results/STUDY)")
+    args = parser.parse_args(argv)
+    out = Path(args.out or f"benchmarks/results/{args.study}")
+    (first_study if args.study == "smax" else second_study)(out)
     return 0
 
 

@@ -317,6 +317,94 @@ def test_the_smax_rule_judges_paired_win_rates_by_the_plans_intervals(tmp_path, 
     assert "| smax-3s_vs_5z | 0.0% | 0.0% | no |" in out and "Harder map: open" in out
 
 
+@pytest.mark.parametrize(
+    "finals, chosen, why",
+    [
+        # 3s_vs_5z saturates on one seed; the next two in the paper's gap order qualify (20 and 90 inclusive).
+        ({"smax-3s_vs_5z": [99.2, 88.3], "smax-10m_vs_11m": [50.0, 20.0], "smax-5m_vs_6m": [90.0, 60.0]},
+         ["smax-10m_vs_11m", "smax-5m_vs_6m"], "two maps qualify"),
+        # a map that could outrank the choice has not run: open, though two qualify
+        ({"smax-3s_vs_5z": [99.2], "smax-10m_vs_11m": [50.0, 30.0], "smax-5m_vs_6m": [40.0, 60.0]}, [], "open"),
+        # the second choice among maps without a recorded gap: the lower mean QMIX rate, once all have run
+        ({"smax-3s_vs_5z": [0.0, 0.0], "smax-10m_vs_11m": [19.9, 30.0], "smax-5m_vs_6m": [50.0, 50.0],
+          "smax-3m": [95.0, 96.0], "smax-8m": [80.0, 85.0], "smax-2s3z": [30.0, 40.0]}, [], "open: smax-3s5z"),
+        ({"smax-3s_vs_5z": [0.0, 0.0], "smax-10m_vs_11m": [19.9, 30.0], "smax-5m_vs_6m": [50.0, 50.0],
+          "smax-3m": [95.0, 96.0], "smax-8m": [80.0, 85.0], "smax-2s3z": [30.0, 40.0], "smax-3s5z": [91.0, 50.0]},
+         ["smax-5m_vs_6m", "smax-2s3z"], "two maps qualify"),
+        # one qualifies: the fallback has both seeds >= 10% (8m's mean 52% is closer) and the mean closest to 55%
+        ({"smax-3s_vs_5z": [0.0, 0.0], "smax-10m_vs_11m": [12.0, 30.0], "smax-5m_vs_6m": [50.0, 50.0],
+          "smax-3m": [95.0, 96.0], "smax-8m": [99.0, 5.0], "smax-2s3z": [92.0, 95.0], "smax-3s5z": [0.0, 0.0]},
+         ["smax-5m_vs_6m", "smax-10m_vs_11m"], "one map qualifies; smax-10m_vs_11m"),
+        ({m: [0.0, 0.0] for m in ("smax-3s_vs_5z", "smax-10m_vs_11m", "smax-5m_vs_6m", "smax-3m", "smax-8m",
+                                  "smax-2s3z", "smax-3s5z")}, [], "no map qualifies"),
+    ],
+)  # fmt: skip
+def test_the_second_smax_plan_chooses_two_qualifying_maps_in_the_papers_gap_order(finals, chosen, why):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    smax_rule = load_script("smax_rule")
+    got, said = smax_rule.choose_maps(finals)
+    assert got == chosen and said.startswith(why), said
+
+
+def test_the_second_smax_plans_power_is_its_formula_with_the_binomial_floor():
+    smax_rule = load_script("smax_rule")
+    # The plan's coefficients: 2.35 s at 5 seeds, 1.41 s at 10.
+    assert smax_rule.detectable_difference(1.0, 5) == pytest.approx(2.35, abs=0.005)
+    assert smax_rule.detectable_difference(1.0, 10) == pytest.approx(1.41, abs=0.005)
+    assert smax_rule.spread([50.0, 30.0]) == pytest.approx(np.std([50.0, 30.0], ddof=1))
+    # Two equal seeds at 40%: the binomial floor sqrt(0.4 * 0.6 / 128), in points.
+    assert smax_rule.spread([40.0, 40.0]) == pytest.approx(100 * (0.24 / 128) ** 0.5)
+
+
+def test_the_second_smax_plans_beta_ablation_goes_where_the_methods_learn_most_and_none_below_20():
+    smax_rule = load_script("smax_rule")
+    high_but_one_unlearned = {"QMIX": [90.0, 90.0], "TwinQMIX": [95.0, 95.0], "EMIX": [10.0, 19.0]}
+    learned = {"QMIX": [40.0, 50.0], "TwinQMIX": [45.0, 45.0], "EMIX": [30.0, 30.0]}
+    assert smax_rule.ablation_map({"a": high_but_one_unlearned, "b": learned}, 2) == "b"
+    assert smax_rule.ablation_map({"a": {**learned, "EMIX": [60.0, 60.0]}, "b": learned}, 2) == "a"
+    assert smax_rule.ablation_map({"a": high_but_one_unlearned}, 2) is None
+    assert smax_rule.ablation_map({"b": {**learned, "EMIX": [30.0]}}, 2) is None  # a cell missing: open
+
+
+def test_the_second_smax_study_prints_its_prescreen_power_grid_and_ablation_map(tmp_path, capsys, monkeypatch):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import learning_report
+
+    import sb3_emix.zoo.compare
+
+    smax_rule = load_script("smax_rule")
+    monkeypatch.setattr(sb3_emix.zoo.compare, "compare", functools.partial(sb3_emix.zoo.compare.compare, reps=200))
+    prescreen = {"smax-3s_vs_5z": (99.2, 88.3), "smax-10m_vs_11m": (50.0, 30.0), "smax-5m_vs_6m": (40.0, 60.0)}
+    rows = [
+        learning_row(task, "QMIX", seed, step, 1.0, final / 100 * step / 2_000_000, 2.0 * seed - 500)
+        for task, values in prescreen.items()
+        for seed, final in zip((300, 301), values, strict=True)
+        for step in (0, 1_000_000, 2_000_000)
+    ]
+    (tmp_path / "prescreen").mkdir()
+    learning_report.write_combined_csv(rows, tmp_path / "prescreen" / "learning.csv")
+    qmix = np.array([30.0, 40.0, 50.0, 60.0, 70.0])
+    grid = {"QMIX": qmix, "TwinQMIX": qmix + [1, -1, 2, -2, 0], "EMIX": qmix + [10, 12, 8, 11, 9]}
+    rows = [
+        learning_row(task, method, seed, step, 1.0, final / 100 * step / 2_000_000, 1.0)
+        for task in ("smax-10m_vs_11m", "smax-5m_vs_6m")
+        for method, values in grid.items()
+        for seed, final in enumerate(values + (task == "smax-5m_vs_6m") * 5)  # 5m_vs_6m learned more
+        for step in (0, 1_000_000, 2_000_000)
+    ]
+    learning_report.write_combined_csv(rows, tmp_path / "learning.csv")
+    assert smax_rule.main(["--study", "smax2", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| smax-3s_vs_5z | +9.47 | 99.2% | 88.3% | no | 101 s |" in out  # the mean of 100 and 102 s
+    assert "| smax-10m_vs_11m | +4.99 | 50.0% | 30.0% | yes |" in out
+    assert "| smax-3m | +1.47 |  |  | (not complete) |  |" in out
+    assert "Chosen maps: smax-10m_vs_11m, smax-5m_vs_6m (two maps qualify)" in out
+    # s = sd(50, 30) = 14.1, 2.35 s = 33.2 > 4.99; 40 and 60 the same.
+    assert "| smax-10m_vs_11m | 14.1 | 33.2 | 19.9 | +4.99 | no |" in out
+    assert out.count("| EMIX - QMIX | 5 | +10.0 [+8.0, +12.0] |") == 2 and "EMIX better than QMIX" in out
+    assert "Beta ablation map: smax-5m_vs_6m" in out and "### beta ablation on smax-5m_vs_6m" in out
+
+
 @pytest.mark.parametrize("default_offset, reading", [(-20.0, "becomes `frozen`"), (-3.0, "stays `scaled`")])
 def test_the_ablation_rule_finds_a_helpful_beta_and_a_default_worse_beyond_delta(
     tmp_path, capsys, default_offset, reading
