@@ -2,7 +2,7 @@
 and the second (benchmarks/results/smax2/PLAN.md).
 
     python benchmarks/smax_rule.py                      # the first study's committed runs (learning.csv)
-    python benchmarks/smax_rule.py --study smax2        # the second study's
+    python benchmarks/smax_rule.py --study smax2        # the second study's (--figures DIR: its figures)
     python benchmarks/smax_rule.py --out OTHER_FOLDER   # a grid's own output folder (runs/)
 
 Prints the pre-screen (the second study's with its choice of maps and the grid's power), then per
@@ -334,11 +334,65 @@ def ablation_map(finals: dict[str, dict[str, list[float]]], n_seeds: int) -> str
     return max(learned, key=lambda task: np.mean(means[task])) if learned else None
 
 
-def second_study(out: Path) -> None:
+def seeds_shown(counts: np.ndarray) -> str:
+    """The paired seeds' count over a curve's evaluations: ``5``, or ``3-5`` where it varies."""
+    low, high = int(counts.min()), int(counts.max())
+    return f"{low}" if low == high else f"{low}-{high}"
+
+
+def plot_paired_differences(
+    rows: Sequence[dict], task: str, pairs: Sequence[tuple[str, str]], seeds: Sequence[int], path: Path
+) -> None:
+    """
+    Write the figure of the paired win-rate differences at every evaluation, each with its 95%
+    t-interval (the plan judges the one at the last evaluation only).
+
+    :param rows: rows of :func:`collect_rows`
+    :param task: the map's preset
+    :param pairs: the ``(first, second)`` differences
+    :param seeds: the seeds that pair the runs
+    :param path: the PNG to write
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")  # no display on servers and CI
+    import matplotlib.pyplot as plt
+
+    win = {(r["method"], r["seed"], r["timesteps"]): 100 * r["eval_win_rate"] for r in rows if r["task"] == task}
+    steps = sorted({step for _, _, step in win})
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for first, second in pairs:
+        points = []
+        for step in steps:
+            diffs = [
+                win[first, s, step] - win[second, s, step]
+                for s in seeds
+                if {(first, s, step), (second, s, step)} <= win.keys()
+            ]
+            if len(diffs) >= 2:
+                points.append((step, *mean_ci95(diffs), len(diffs)))
+        if points:
+            x, mean, half, n = (np.array(v) for v in zip(*points, strict=True))
+            (line,) = ax.plot(x, mean, marker="o", markersize=3, label=f"{first} - {second} (n={seeds_shown(n)})")
+            ax.fill_between(x, mean - half, mean + half, color=line.get_color(), alpha=0.2)
+    ax.axhline(0.0, color="grey", lw=0.8)
+    ax.set_xlabel("joint env steps")
+    ax.set_ylabel("paired difference of the greedy win rate (points)")
+    ax.set_title(f"{task}: paired differences, mean over seeds, 95% t-interval", fontsize=10)
+    ax.grid(alpha=0.3)
+    if ax.lines[1:]:
+        ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def second_study(out: Path, figures: Path | None = None) -> None:
     """
     Print the second study: the pre-screen, the grid on the chosen maps, the beta ablation.
 
     :param out: the study's folder (``learning.csv`` or ``runs/``, the pre-screen in ``prescreen/``)
+    :param figures: where to write each chosen map's ``paired_<task>.png`` (None: no figures)
     """
     chosen = prescreen2(collect_rows(out / "prescreen", list(PAPER_TABLE1), ["QMIX"], list(PRESCREEN2_SEEDS)))
     rows = collect_rows(out, chosen, [*METHODS, *BETAS], list(SEEDS2))
@@ -346,6 +400,8 @@ def second_study(out: Path) -> None:
     for task in chosen:
         print(f"## {task}\n")
         finals[task] = compare_map(rows, task, METHODS, PAIRS, "QMIX", SEEDS2, BUDGET2)
+        if figures is not None:
+            plot_paired_differences(rows, task, PAIRS, SEEDS2, figures / f"paired_{task}.png")
         if table := diagnostics_table(rows, [task], METHODS, TRAIN_METRICS):
             print(f"Maxmin heads and energy, each run's mean over its evaluations, then over seeds:\n\n{table}\n")
     beta_map = ablation_map(finals, len(SEEDS2))
@@ -384,9 +440,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--study", choices=["smax", "smax2"], default="smax", help="which comparison")
     parser.add_argument("--out", help="the study's output folder (default: benchmarks/results/STUDY)")
+    parser.add_argument("--figures", help="smax2: write each chosen map's paired differences per evaluation here")
     args = parser.parse_args(argv)
     out = Path(args.out or f"benchmarks/results/{args.study}")
-    (first_study if args.study == "smax" else second_study)(out)
+    if args.study == "smax":
+        first_study(out)
+    else:
+        second_study(out, Path(args.figures) if args.figures else None)
     return 0
 
 

@@ -393,7 +393,7 @@ def test_the_second_smax_study_prints_its_prescreen_power_grid_and_ablation_map(
         for step in (0, 1_000_000, 2_000_000)
     ]
     learning_report.write_combined_csv(rows, tmp_path / "learning.csv")
-    assert smax_rule.main(["--study", "smax2", "--out", str(tmp_path)]) == 0
+    assert smax_rule.main(["--study", "smax2", "--out", str(tmp_path), "--figures", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| smax-3s_vs_5z | +9.47 | 99.2% | 88.3% | no | 101 s |" in out  # the mean of 100 and 102 s
     assert "| smax-10m_vs_11m | +4.99 | 50.0% | 30.0% | yes |" in out
@@ -403,6 +403,7 @@ def test_the_second_smax_study_prints_its_prescreen_power_grid_and_ablation_map(
     assert "| smax-10m_vs_11m | 14.1 | 33.2 | 19.9 | +4.99 | no |" in out
     assert out.count("| EMIX - QMIX | 5 | +10.0 [+8.0, +12.0] |") == 2 and "EMIX better than QMIX" in out
     assert "Beta ablation map: smax-5m_vs_6m" in out and "### beta ablation on smax-5m_vs_6m" in out
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == ["paired_smax-10m_vs_11m.png", "paired_smax-5m_vs_6m.png"]
 
 
 @pytest.mark.parametrize("default_offset, reading", [(-20.0, "becomes `frozen`"), (-3.0, "stays `scaled`")])
