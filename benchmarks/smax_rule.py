@@ -335,7 +335,12 @@ def ablation_map(finals: dict[str, dict[str, list[float]]], n_seeds: int) -> str
 
 
 def seeds_shown(counts: np.ndarray) -> str:
-    """The paired seeds' count over a curve's evaluations: ``5``, or ``3-5`` where it varies."""
+    """
+    The paired seeds' count over a curve's evaluations: ``5``, or ``3-5`` where it varies.
+
+    :param counts: the count at each evaluation
+    :return: the label
+    """
     low, high = int(counts.min()), int(counts.max())
     return f"{low}" if low == high else f"{low}-{high}"
 
