@@ -67,9 +67,10 @@ def run_scores(rows: Sequence[dict], budget: int = BUDGET) -> dict[tuple[str, st
     scores = {}
     for key, run in runs.items():
         run.sort(key=lambda r: r["timesteps"])
-        if run[-1]["timesteps"] != budget or math.isnan(run[-1]["eval_win_rate"]):
+        # A run resumed by the second study's code ends at the first step past the budget (2,000,002).
+        if not budget <= run[-1]["timesteps"] < budget + 1000 or math.isnan(run[-1]["eval_win_rate"]):
             continue
-        steps = np.array([r["timesteps"] for r in run], dtype=float)
+        steps = np.minimum([r["timesteps"] for r in run], budget).astype(float)
         wins = 100 * np.array([r["eval_win_rate"] for r in run])
         auc = float(np.sum((wins[1:] + wins[:-1]) / 2 * np.diff(steps)) / budget)
         scores[key] = (float(wins[-1]), auc)

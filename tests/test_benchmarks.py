@@ -375,11 +375,13 @@ def test_the_second_smax_study_prints_its_prescreen_power_grid_and_ablation_map(
     smax_rule = load_script("smax_rule")
     monkeypatch.setattr(sb3_emix.zoo.compare, "compare", functools.partial(sb3_emix.zoo.compare.compare, reps=200))
     prescreen = {"smax-3s_vs_5z": (99.2, 88.3), "smax-10m_vs_11m": (50.0, 30.0), "smax-5m_vs_6m": (40.0, 60.0)}
+    # 10m_vs_11m's seed 301 resumed at 1M: its code evaluates again there and ends just past 2M.
+    resumed = (0, 1_000_000, 1_000_002, 2_000_002)
     rows = [
-        learning_row(task, "QMIX", seed, step, 1.0, final / 100 * step / 2_000_000, 2.0 * seed - 500)
+        learning_row(task, "QMIX", seed, step, 1.0, final / 100 * min(step, 2_000_000) / 2_000_000, 2.0 * seed - 500)
         for task, values in prescreen.items()
         for seed, final in zip((300, 301), values, strict=True)
-        for step in (0, 1_000_000, 2_000_000)
+        for step in (resumed if (task, seed) == ("smax-10m_vs_11m", 301) else (0, 1_000_000, 2_000_000))
     ]
     (tmp_path / "prescreen").mkdir()
     learning_report.write_combined_csv(rows, tmp_path / "prescreen" / "learning.csv")
