@@ -273,7 +273,7 @@ def prescreen2(rows: Sequence[dict]) -> list[str]:
     :return: the chosen maps
     """
     scores = run_scores(rows, BUDGET2)
-    wall = {(r["task"], r["seed"]): r["wall_time_s"] for r in rows if r["timesteps"] == BUDGET2}
+    wall = {(r["task"], r["seed"]): r["wall_time_s"] for r in rows if r["timesteps"] >= BUDGET2}
     seeds = PRESCREEN2_SEEDS
     print(f"Stage 1, pre-screen (QMIX, seeds {seeds[0]} and {seeds[1]}, 2M steps, {EVAL_EPISODES} greedy episodes):\n")
     head = " | ".join(f"seed {s}" for s in seeds)

@@ -398,7 +398,7 @@ def test_the_second_smax_study_prints_its_prescreen_power_grid_and_ablation_map(
     assert smax_rule.main(["--study", "smax2", "--out", str(tmp_path), "--figures", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| smax-3s_vs_5z | +9.47 | 99.2% | 88.3% | no | 101 s |" in out  # the mean of 100 and 102 s
-    assert "| smax-10m_vs_11m | +4.99 | 50.0% | 30.0% | yes |" in out
+    assert "| smax-10m_vs_11m | +4.99 | 50.0% | 30.0% | yes | 101 s |" in out  # seed 301's last row past 2M
     assert "| smax-3m | +1.47 |  |  | (not complete) |  |" in out
     assert "Chosen maps: smax-10m_vs_11m, smax-5m_vs_6m (two maps qualify)" in out
     # s = sd(50, 30) = 14.1, 2.35 s = 33.2 > 4.99; 40 and 60 the same.
