@@ -206,7 +206,8 @@ def warn_if_budget_cannot_train(model: OffPolicyAlgorithm, budget: int, length: 
     missing = max(model.batch_size, model.learning_starts) - model.replay_buffer.size()
     if missing <= 0 or model.gradient_steps == 0 or length is None or budget // length >= missing:
         return False
-    warnings.warn(no_gradient_step_message(model, budget, length), NoGradientStepWarning, stacklevel=3)
+    # stacklevel 4: past this function, EMIX.learn and its _learner_synced wrapper, to learn's caller.
+    warnings.warn(no_gradient_step_message(model, budget, length), NoGradientStepWarning, stacklevel=4)
     return True
 
 
@@ -218,4 +219,4 @@ def warn_if_no_gradient_step(model: OffPolicyAlgorithm) -> None:
     :param model: the algorithm
     """
     if model.gradient_steps > 0 and model.replay_buffer.size() < max(model.batch_size, model.learning_starts):
-        warnings.warn(no_gradient_step_message(model), NoGradientStepWarning, stacklevel=3)
+        warnings.warn(no_gradient_step_message(model), NoGradientStepWarning, stacklevel=4)  # as above

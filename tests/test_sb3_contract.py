@@ -413,8 +413,10 @@ def test_bad_settings_get_a_clear_error(kwargs, words):
 def test_a_budget_that_cannot_reach_the_first_update_warns_at_learn():
     model = toy_model(learning_starts=8)  # 6-step episodes: the first update needs 48 steps
     words = r"will likely take no gradient step.*about 2 episodes.*needs 8 episodes.*at least 48"
-    with pytest.warns(NoGradientStepWarning, match=words):
+    with pytest.warns(NoGradientStepWarning, match=words) as caught:
         model.learn(12)
+    # the warning points at the call of learn, not into sb3_emix
+    assert [w.filename for w in caught if w.category is NoGradientStepWarning] == [__file__]
     assert model._n_updates == 0
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -425,8 +427,9 @@ def test_a_budget_that_cannot_reach_the_first_update_warns_at_learn():
 def test_a_learn_that_took_no_gradient_step_says_so_when_the_episode_length_is_unknown():
     model = toy_model(learning_starts=8)
     model.env.venv.max_episode_steps = None  # an env that declares no time limit
-    with pytest.warns(UserWarning, match=r"took no gradient step.*needs 8 episodes.*holds 2"):
+    with pytest.warns(UserWarning, match=r"took no gradient step.*needs 8 episodes.*holds 2") as caught:
         model.learn(12)
+    assert [w.filename for w in caught if w.category is NoGradientStepWarning] == [__file__]
 
 
 def test_the_default_log_interval_dumps_once_per_that_many_team_episodes(monkeypatch):
