@@ -393,6 +393,20 @@ def plot_paired_differences(
     plt.close(fig)
 
 
+def beta_ablation(rows: Sequence[dict], task: str, seeds: Sequence[int], budget: int) -> None:
+    """
+    Print the beta ablation on ``task``: each beta of EMIX against TwinQMIX (beta 0).
+
+    :param rows: rows of :func:`collect_rows`
+    :param task: the map's preset
+    :param seeds: the seeds the plan asks for
+    :param budget: the runs' budget
+    """
+    print(f"### beta ablation on {task}\n")
+    pairs = [(beta, "TwinQMIX") for beta in (*BETAS, "EMIX")]
+    compare_map(rows, task, ("TwinQMIX", *BETAS, "EMIX"), pairs, "TwinQMIX", seeds, budget)
+
+
 def second_study(out: Path, figures: Path | None = None) -> None:
     """
     Print the second study: the pre-screen, the grid on the chosen maps, the beta ablation.
@@ -413,9 +427,7 @@ def second_study(out: Path, figures: Path | None = None) -> None:
     beta_map = ablation_map(finals, len(SEEDS2))
     print(f"Beta ablation map: {beta_map or 'open'}\n")
     if beta_map:
-        print(f"### beta ablation on {beta_map}\n")
-        pairs = [(beta, "TwinQMIX") for beta in (*BETAS, "EMIX")]
-        compare_map(rows, beta_map, ("TwinQMIX", *BETAS, "EMIX"), pairs, "TwinQMIX", SEEDS2, BUDGET2)
+        beta_ablation(rows, beta_map, SEEDS2, BUDGET2)
 
 
 def first_study(out: Path) -> None:
@@ -431,9 +443,7 @@ def first_study(out: Path) -> None:
             print(f"## {task}\n")
             compare_map(rows, task, METHODS, PAIRS, "QMIX")
             if any(r["task"] == task and r["method"] in BETAS for r in rows):
-                print(f"### beta ablation on {task}\n")
-                pairs = [(beta, "TwinQMIX") for beta in (*BETAS, "EMIX")]
-                compare_map(rows, task, ("TwinQMIX", *BETAS, "EMIX"), pairs, "TwinQMIX")
+                beta_ablation(rows, task, SEEDS, BUDGET)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
